@@ -1,0 +1,170 @@
+"""``sidp-data``: thin Typer commands; each parses options, builds a config and calls one stage."""
+
+from __future__ import annotations
+
+import functools
+import sys
+import warnings
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from sidp_data.errors import SidpError
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, help="Build and inspect SIDP scene stores.")
+store_app = typer.Typer(no_args_is_help=True, add_completion=False, help="Inspect scene stores.")
+app.add_typer(store_app, name="store")
+console = Console(stderr=True, width=None if Console(stderr=True).is_terminal else 140)
+out = Console(width=None if Console().is_terminal else 140)
+
+# zarr warns that consolidated metadata is not in the v3 spec on every consolidate/open;
+# we consolidate per scene on purpose (fewer reads remotely), so the warning is noise.
+warnings.filterwarnings("ignore", message="Consolidated metadata is currently not part")
+
+
+def cli_errors(fn):
+    """Bad input -> one line on stderr and exit 1; bad options -> exit 2. No traceback."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except SidpError as err:
+            console.print(f"[red]error:[/red] {err}", highlight=False, soft_wrap=True)
+            raise typer.Exit(1) from None
+        except ValueError as err:
+            console.print(f"[red]invalid option:[/red] {err}", highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def _range(text: str, name: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"{name} must be 'LO,HI', got {text!r}") from None
+    return lo, hi
+
+
+@app.command()
+@cli_errors
+def synth(
+    out_dir: Path = typer.Argument(..., help="Folder to write interndata/, meshes/ and ground_truth/ into."),
+    scenes: int = typer.Option(2, help="Number of scenes."),
+    episodes_per_scene: int = typer.Option(3, help="Expert episodes per scene."),
+    seed: int = typer.Option(0, help="Seed: the same seed writes the same files."),
+    layout: str = typer.Option("v0.5", help="InternData-N1 layout: v0.5 (current) or v0.1 (legacy trajectory folders)."),
+    path_length_m: str = typer.Option("3,7", help="Range of expert path lengths, 'LO,HI' metres."),
+):
+    """Procedural multi-room scenes in the InternData-N1 layout, with meshes (OBJ, GLB, USD) and ground truth."""
+    from sidp_data.synth import SynthConfig, synthesize
+
+    cfg = SynthConfig(scenes=scenes, episodes_per_scene=episodes_per_scene, seed=seed, layout=layout,
+                      path_length_m=_range(path_length_m, "--path-length-m"))
+    with console.status("rendering scenes") as status:
+        summaries = synthesize(out_dir, cfg, progress=lambda s, e: status.update(f"rendering {s} episode {e}"))
+    t = Table("scene", "footprint (m)", "primitives", "episodes", "frames", title=f"wrote {out_dir}")
+    for s in summaries:
+        t.add_row(s["scene_id"], "{:.1f} x {:.1f}".format(*s["footprint_m"]), str(s["primitives"]),
+                  str(s["episodes"]), str(s["frames"]))
+    out.print(t)
+
+
+@app.command("import-episodes")
+@cli_errors
+def import_episodes_cmd(
+    source_dir: Path = typer.Argument(..., help="InternData-N1 root (v0.5 or v0.1 layout), or a `synth` output folder."),
+    store: Path = typer.Option(..., "--store", help="Store folder to create."),
+    start_every: int = typer.Option(0, help="0: each episode's first frame is a start; K: every K-th frame."),
+    depth_scale: float = typer.Option(10000.0, help="Raw depth units per metre (InternData-N1: 10000)."),
+    no_depth_check: bool = typer.Option(False, help="Skip the check that refuses wrongly scaled depth."),
+    extrinsic_axes: str = typer.Option("opengl", help="Camera axes of observation.camera_extrinsic: opengl or opencv."),
+    mesh_root: Optional[Path] = typer.Option(None, help="Folder of scene meshes (<scene>/*.obj|glb|usd...); default SOURCE/meshes if present."),
+    image_side: int = typer.Option(224, help="Letterbox RGB and depth to this square (NavDP: 224); 0 keeps the native size."),
+    overwrite: bool = typer.Option(False, help="Replace an existing store."),
+):
+    """Read episodes and write reusable start observations (RGB memory, depth, K, poses, expert path) to a new store."""
+    from sidp_data.ingest import ImportConfig, import_episodes
+
+    cfg = ImportConfig(start_every=start_every, depth_scale_per_m=depth_scale, check_depth_scale=not no_depth_check,
+                       extrinsic_axes=extrinsic_axes, mesh_root=str(mesh_root) if mesh_root else None,
+                       image_side_px=image_side)
+    with console.status("importing") as status:
+        rep = import_episodes(source_dir, store, cfg, overwrite=overwrite,
+                              progress=lambda s, e, n: status.update(f"importing {s} episode {e} ({n} frames)"))
+    for w in rep.warnings:
+        console.print(f"[yellow]warning:[/yellow] {w}", highlight=False, soft_wrap=True)
+    out.print(f"imported {rep.scenes} scenes, {rep.episodes} episodes, {rep.frames} frames -> {rep.starts} starts "
+              f"in {rep.seconds:.1f} s ({rep.frames_per_s:.0f} frames/s) into {store}")
+
+
+def _print_store(store_path: Path) -> None:
+    from sidp_data.store import Store
+
+    info = Store.open(store_path).summary()
+    out.print(f"[bold]{info['path']}[/bold]  {info['format']}  (sidp {info['tool_version']}, built {info['created_utc']})")
+    t = Table("scene", "layout", "episodes", "frames", "starts", "image", "depth median (m)", "sources")
+    for r in info["scenes"]:
+        kinds = ", ".join(sorted({src["kind"] for src in r["sources"]})) or "-"
+        t.add_row(r["scene_id"], r["layout"], str(r["n_episodes"]), str(r["n_frames"]), str(r["n_starts"]),
+                  f"{r['image_width_px']}x{r['image_height_px']}", f"{r['depth_median_m']:.2f}", kinds)
+    out.print(t)
+    out.print(f"{len(info['scenes'])} scenes, {info['n_starts']} starts, {info['size_bytes'] / 1e6:.1f} MB")
+    for name, st in info["stages"].items():
+        out.print(f"stage {name}: config sha256 {st['config_sha256'][:12]}  {st['config']}", highlight=False)
+
+
+@store_app.command("info")
+@cli_errors
+def store_info(store: Path = typer.Argument(..., help="Store folder.")):
+    """Format version, scenes, counts and sizes of a store, and how it was built."""
+    _print_store(store)
+
+
+@app.command()
+@cli_errors
+def preview(
+    store: Path = typer.Argument(..., help="Store folder."),
+    out_dir: Path = typer.Option(Path("previews"), help="Folder for the PNG files."),
+    scene: Optional[list[str]] = typer.Option(None, help="Scene id (repeatable); default all."),
+):
+    """Pictures of what a store holds: per scene, a start's RGB memory and depth."""
+    from sidp_data.preview import write_previews
+    from sidp_data.store import Store
+
+    for p in write_previews(Store.open(store), out_dir, scene):
+        out.print(f"wrote {p}")
+
+
+@app.command()
+@cli_errors
+def demo(
+    out_dir: Path = typer.Argument(Path("demo_out"), help="Working folder for the sample data, the store and pictures."),
+    seed: int = typer.Option(0, help="Seed of the sample data."),
+):
+    """The README's main job on generated sample data: synthesise, import, show the store, write pictures."""
+    from sidp_data.ingest import ImportConfig, import_episodes
+    from sidp_data.preview import write_previews
+    from sidp_data.store import Store
+    from sidp_data.synth import SynthConfig, synthesize
+
+    sample, store = out_dir / "sample", out_dir / "store"
+    with console.status("synthesising sample data"):
+        synthesize(sample, SynthConfig(scenes=2, episodes_per_scene=3, seed=seed))
+    rep = import_episodes(sample, store, ImportConfig(start_every=8), overwrite=True)
+    out.print(f"imported {rep.frames} frames at {rep.frames_per_s:.0f} frames/s")
+    _print_store(store)
+    for p in write_previews(Store.open(store), out_dir / "previews"):
+        out.print(f"wrote {p}")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,43 @@
+"""Every command has --help; the README's main job runs end to end."""
+
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from sidp_data.cli import app as data_app
+from sidp_train.cli import app as train_app
+
+runner = CliRunner()
+
+
+@pytest.mark.parametrize("args", [[], ["synth"], ["import-episodes"], ["store"], ["store", "info"], ["preview"], ["demo"]])
+def test_data_help(args):
+    res = runner.invoke(data_app, [*args, "--help"])
+    assert res.exit_code == 0, res.output
+    assert "Usage" in res.output
+
+
+@pytest.mark.parametrize("args", [[], ["inspect"]])
+def test_train_help(args):
+    res = runner.invoke(train_app, [*args, "--help"])
+    assert res.exit_code == 0, res.output
+
+
+def test_bad_option_is_exit_2(tmp_path):
+    res = runner.invoke(data_app, ["synth", str(tmp_path / "x"), "--scenes", "0"])
+    assert res.exit_code == 2
+    assert "scenes must be >= 1" in res.output
+
+
+def test_demo_end_to_end(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "sidp_data.cli", "demo", str(tmp_path / "demo")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "2 scenes" in proc.stdout
+    pics = sorted((tmp_path / "demo" / "previews").glob("*.png"))
+    assert len(pics) == 2 and all(p.stat().st_size > 10_000 for p in pics)
+    proc = subprocess.run([sys.executable, "-m", "sidp_train.cli", "inspect", str(tmp_path / "demo" / "store")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "(8, 8, 3, 224, 224)" in proc.stdout

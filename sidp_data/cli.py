@@ -102,6 +102,112 @@ def import_episodes_cmd(
               f"in {rep.seconds:.1f} s ({rep.frames_per_s:.0f} frames/s) into {store}")
 
 
+def _floats(text: str, n: int, name: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != n:
+        raise ValueError(f"{name} takes {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
+@app.command("build-esdf")
+@cli_errors
+def build_esdf_cmd(
+    store: Path = typer.Option(..., "--store", help="Store folder."),
+    scene: Optional[list[str]] = typer.Option(None, help="Scene id (repeatable); default all scenes."),
+    mesh: Optional[Path] = typer.Option(None, help="Mesh to build from (OBJ, PLY, GLB/GLTF, USD); one --scene."),
+    pointcloud: Optional[Path] = typer.Option(None, help="InternData-N1 pointcloud.ply to build from; one --scene."),
+    voxel_size_m: float = typer.Option(0.05, help="Voxel edge, metres."),
+    margin_m: float = typer.Option(0.5, help="Free margin around the source's bounds, metres."),
+    max_voxels: int = typer.Option(200_000_000, help="Refuse volumes with more voxels than this."),
+    bounds: Optional[str] = typer.Option(None, help="Volume bounds 'xmin,ymin,zmin,xmax,ymax,zmax' in metres (world)."),
+    robot_radius_m: float = typer.Option(0.25, help="Robot radius: traversable = clearance >= radius."),
+    band_m: str = typer.Option("0.3,1.5", help="Height band 'LO,HI' (m) for clearance; LO must exceed the robot radius."),
+    seed_point: Optional[list[str]] = typer.Option(None, help="A free point 'x,y,z' (m, world), repeatable."),
+    no_start_seeds: bool = typer.Option(False, help="Do not use the store's camera poses and expert paths as free seeds."),
+    preview: Optional[Path] = typer.Option(None, help="Write a PNG top view (ESDF slice, traversable, starts)."),
+):
+    """Build ESDF volumes and navigation maps (clearance, traversable, islands) into a store."""
+    from sidp_data.maps import MapsConfig, build_esdf
+
+    lo, hi = _floats(band_m, 2, "--band-m")
+    cfg = MapsConfig(voxel_size_m=voxel_size_m, margin_m=margin_m, max_voxels=max_voxels,
+                     bounds_m=_floats(bounds, 6, "--bounds") if bounds else None, robot_radius_m=robot_radius_m,
+                     band_min_m=lo, band_max_m=hi, seed_points_m=tuple(_floats(p, 3, "--seed-point") for p in seed_point or ()),
+                     use_start_seeds=not no_start_seeds)
+    with console.status("building ESDF"):
+        rep = build_esdf(store, cfg, scenes=scene, mesh=mesh, pointcloud=pointcloud, preview=preview)
+    t = Table("scene", "voxels", "seconds", "seeds", "traversable cells", "islands")
+    for sid in rep.scenes:
+        st = rep.stats[sid]
+        t.add_row(sid, f"{st.get('n_voxels', 0):,}", f"{st['seconds']:.2f}", f"{st['n_seeds']} ({st['seed_source']})",
+                  str(st["traversable_cells"]), str(st["islands"]))
+    out.print(t)
+    for p in rep.previews:
+        out.print(f"wrote {p}")
+
+
+def _mix(text: str) -> tuple[tuple[str, float], ...]:
+    try:
+        pairs = [kv.split("=") for kv in text.split(",")]
+        return tuple((k.strip(), float(v)) for k, v in pairs)
+    except ValueError:
+        raise ValueError(f"--mix must look like 'easy=0.4,medium=0.4,hard=0.2', got {text!r}") from None
+
+
+def _bins(text: str) -> tuple[tuple[str, float, float], ...]:
+    try:
+        out = []
+        for item in text.split(","):
+            name, rng = item.split("=")
+            lo, hi = rng.split(":")
+            out.append((name.strip(), float(lo), float(hi) if hi.strip() not in ("", "inf") else float("inf")))
+        return tuple(out)
+    except ValueError:
+        raise ValueError(f"--bins-m must look like 'easy=1:3,medium=3:6,hard=6:inf', got {text!r}") from None
+
+
+@app.command("sample-goals")
+@cli_errors
+def sample_goals_cmd(
+    store: Path = typer.Option(..., "--store", help="Store folder (with navigation maps: run build-esdf first)."),
+    scene: Optional[list[str]] = typer.Option(None, help="Scene id (repeatable); default all scenes."),
+    seed: int = typer.Option(0, help="Seed: the same seed gives identical goal tables."),
+    goals_per_start: int = typer.Option(16, help="Point goals per start."),
+    mix: str = typer.Option("easy=0.4,medium=0.4,hard=0.2", help="Share of point goals per difficulty."),
+    bins_m: str = typer.Option("easy=1:3,medium=3:6,hard=6:inf", help="Geodesic distance bins (m) of each difficulty."),
+    min_geodesic_m: float = typer.Option(1.0, help="Shortest geodesic distance of a point goal."),
+    max_geodesic_m: float = typer.Option(30.0, help="Longest geodesic distance of a point goal."),
+    detour_promote_ratio: float = typer.Option(1.5, help="Pairs with geodesic/Euclidean >= this move up one difficulty."),
+    agnostic_per_start: int = typer.Option(4, help="Goal-agnostic goals per start (+-60 deg, 3-5 m)."),
+    strict_quotas: bool = typer.Option(False, help="Fail (store unchanged) when a scene cannot fill a difficulty."),
+    preview_dir: Optional[Path] = typer.Option(None, help="Write one PNG per scene: traversable map, starts, goals, fans."),
+):
+    """Sample point goals with difficulty labels, goal-agnostic goals and per-goal geodesic distance fields."""
+    from sidp_data.goals import GoalConfig, sample_goals
+
+    cfg = GoalConfig(goals_per_start=goals_per_start, mix=_mix(mix), bins_m=_bins(bins_m), min_geodesic_m=min_geodesic_m,
+                     max_geodesic_m=max_geodesic_m, detour_promote_ratio=detour_promote_ratio,
+                     agnostic_per_start=agnostic_per_start, strict_quotas=strict_quotas, seed=seed)
+    with console.status("sampling goals"):
+        rep = sample_goals(store, cfg, scenes=scene, preview_dir=preview_dir)
+    for w in rep.warnings:
+        console.print(f"[yellow]warning:[/yellow] {w}", highlight=False, soft_wrap=True)
+    t = Table("scene", "starts used", "skipped", "goals", *[b[0] for b in cfg.bins_m], "agnostic", "seconds")
+    for sid, sg in rep.scenes.items():
+        counts = {}
+        for r in sg.rows:
+            counts[r["difficulty"]] = counts.get(r["difficulty"], 0) + 1
+        used = len({r["start_id"] for r in sg.rows})
+        t.add_row(sid, str(used), str(sg.skipped_starts), str(len(sg.rows)), *[str(counts.get(b[0], 0)) for b in cfg.bins_m],
+                  str(counts.get("agnostic", 0)), f"{sg.stats['seconds']:.1f}")
+    out.print(t)
+    for p in rep.previews:
+        out.print(f"wrote {p}")
+
+
 def _print_store(store_path: Path) -> None:
     from sidp_data.store import Store
 

@@ -72,7 +72,24 @@ STARTS_SCHEMA = _schema("starts", "1.0", [
     _f("source_parquet", pa.string(), "episode parquet, relative to the scene's source_dir"),
 ])
 
-TABLE_SCHEMAS = {layout.SCENES_TABLE: SCENES_SCHEMA, layout.STARTS_TABLE: STARTS_SCHEMA}
+GOALS_SCHEMA = _schema("goals", "1.0", [
+    _f("scene_id", pa.string(), "scene of the goal"),
+    _f("goal_id", pa.int32(), "row of the scene's geodesic/distance_cm"),
+    _f("start_id", pa.int32(), "start the goal was sampled for"),
+    _f("kind", pa.string(), "point (a goal to reach) or agnostic (exploration, policy sees the no-goal embedding)"),
+    _f("goal_x_m", pa.float64(), "goal position x", unit="m", frame="world"),
+    _f("goal_y_m", pa.float64(), "goal position y", unit="m", frame="world"),
+    _f("goal_yaw_rad", pa.float64(), "arrival heading along the geodesic", unit="rad", frame="world"),
+    _f("goal_x_base_m", pa.float64(), "goal x in the start's base frame (NavDP point goal)", unit="m", frame="start base"),
+    _f("goal_y_base_m", pa.float64(), "goal y in the start's base frame", unit="m", frame="start base"),
+    _f("goal_yaw_base_rad", pa.float64(), "arrival heading in the start's base frame", unit="rad", frame="start base"),
+    _f("geodesic_m", pa.float64(), "fast-marching distance start -> goal over traversable cells", unit="m"),
+    _f("euclidean_m", pa.float64(), "straight-line distance start -> goal", unit="m"),
+    _f("ratio", pa.float64(), "geodesic / euclidean (detour ratio)"),
+    _f("difficulty", pa.string(), "bin of the geodesic distance (promoted by detour ratio); 'agnostic' for agnostic goals"),
+])
+
+TABLE_SCHEMAS = {layout.SCENES_TABLE: SCENES_SCHEMA, layout.STARTS_TABLE: STARTS_SCHEMA, "goals.parquet": GOALS_SCHEMA}
 
 STORE_JSON_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",

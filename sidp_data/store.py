@@ -128,7 +128,7 @@ class Store:
     def __init__(self, root: Path, header: dict):
         self.root = root
         self.header = header
-        self._scene_cache: dict[str, SceneStarts] = {}
+        self._scene_cache: dict = {}
 
     @classmethod
     def open(cls, path, mode: str = "r") -> "Store":
@@ -201,6 +201,56 @@ class Store:
     def start(self, scene_id: str, start_id: int) -> StartObservation:
         return self.starts(scene_id)[start_id]
 
+    def esdf(self, scene_id: str):
+        """The scene's ESDF (``maps.EsdfVolume``): ``.signed_distance(points_world_m)``."""
+        from sidp_data.maps import ESDF, EsdfVolume
+
+        g = self.scene_group(scene_id)
+        if ESDF not in g:
+            raise StoreError(self.root, f"scene '{scene_id}' has no ESDF; run `sidp-data build-esdf --store {self.root} --scene {scene_id}`")
+        return EsdfVolume(g[ESDF], dict(g[ESDF].attrs))
+
+    def nav(self, scene_id: str):
+        """The scene's navigation maps (``maps.NavMaps``: clearance_m, traversable, island)."""
+        from sidp_data.maps import NAV_CLEARANCE, NavMaps
+
+        g = self.scene_group(scene_id)
+        try:
+            g[NAV_CLEARANCE]
+        except KeyError:
+            raise StoreError(self.root, f"scene '{scene_id}' has no navigation maps; run `sidp-data build-esdf`") from None
+        return NavMaps(g)
+
+    def goals(self, scene_id: str):
+        """pyarrow.Table of the scene's goals (schema: schemas/goals.arrow.json)."""
+        import pyarrow.parquet as pq
+
+        from sidp_data.goals import goals_table_path
+
+        self._check_scene(scene_id)
+        p = goals_table_path(self.root, scene_id)
+        if not p.is_file():
+            raise StoreError(self.root, f"scene '{scene_id}' has no goals; run `sidp-data sample-goals --store {self.root} --scene {scene_id}`")
+        return pq.read_table(p)
+
+    def geodesic_fields(self, scene_id: str):
+        """All goal fields of a scene (``goals.GeodesicFields``), for batched lookup."""
+        from sidp_data.goals import GEODESIC_CM, GeodesicFields
+
+        key = ("geodesic", scene_id)
+        if key not in self._scene_cache:
+            g = self.scene_group(scene_id)
+            try:
+                arr = g[GEODESIC_CM]
+            except KeyError:
+                raise StoreError(self.root, f"scene '{scene_id}' has no geodesic fields; run `sidp-data sample-goals`") from None
+            self._scene_cache[key] = GeodesicFields(arr, dict(arr.attrs))
+        return self._scene_cache[key]
+
+    def geodesic(self, scene_id: str, goal_id: int):
+        """One goal's field (``goals.GeodesicField``): ``.distance(points_xy_m)``."""
+        return self.geodesic_fields(scene_id).field(int(goal_id))
+
     def sources(self, scene_id: str) -> list[dict]:
         self._check_scene(scene_id)
         tab = self.scene_table()
@@ -226,6 +276,16 @@ class Store:
 
 
 # -- writing -----------------------------------------------------------------------------
+def update_header_stage(root: Path, stage: str, config: dict) -> None:
+    """Record a stage's resolved config in store.json, atomically (write, then rename)."""
+    p = Path(root) / layout.STORE_JSON
+    header = json.loads(p.read_text())
+    header.setdefault("stages", {})[stage] = {"config": config, "config_sha256": config_sha256(config)}
+    tmp = p.with_name(f".{p.name}.{uuid.uuid4().hex[:8]}")
+    tmp.write_text(json.dumps(header, indent=2, default=str) + "\n")
+    os.replace(tmp, p)
+
+
 def zarr_codecs(kind: str):
     """Compressors chosen by measurement (benchmarks/bench_import.py): lz4 on one chunk
     per start reads 8 memory images in ~1 ms; zstd with byte shuffle for float fields."""

@@ -89,7 +89,9 @@ GOALS_SCHEMA = _schema("goals", "1.0", [
     _f("difficulty", pa.string(), "bin of the geodesic distance (promoted by detour ratio); 'agnostic' for agnostic goals"),
 ])
 
-TABLE_SCHEMAS = {layout.SCENES_TABLE: SCENES_SCHEMA, layout.STARTS_TABLE: STARTS_SCHEMA, "goals.parquet": GOALS_SCHEMA}
+# Tables at the store's root; goals/<scene_id>.parquet follow GOALS_SCHEMA.
+TABLE_SCHEMAS = {layout.SCENES_TABLE: SCENES_SCHEMA, layout.STARTS_TABLE: STARTS_SCHEMA}
+ALL_TABLE_SCHEMAS = {**TABLE_SCHEMAS, "goals.parquet": GOALS_SCHEMA}
 
 STORE_JSON_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -135,7 +137,7 @@ def schema_to_json(schema: pa.Schema) -> dict:
 
 def expected_files() -> dict[str, dict]:
     out = {"store.schema.json": STORE_JSON_SCHEMA}
-    for name, schema in TABLE_SCHEMAS.items():
+    for name, schema in ALL_TABLE_SCHEMAS.items():
         out[name.replace(".parquet", ".arrow.json")] = schema_to_json(schema)
     return out
 

@@ -117,11 +117,23 @@ def geodesic_from(traversable: np.ndarray, cell_m: float, origin_xy_m: np.ndarra
     ys = origin_xy_m[1] + cell_m * np.arange(Y)
     r0 = FMM_SEED_RADIUS_CELLS * cell_m
     phi = np.hypot(xs[:, None] - point_xy_m[0], ys[None, :] - point_xy_m[1]) - r0
-    # The seed circle must lie in free space: unmask it even at the edge of an island.
-    seed = phi <= 0
-    mask = ~traversable & ~seed
-    if not (traversable & ~seed).any() and not seed.any():
+    # The initial front is the circle, cut where an obstacle hides it from the point: a
+    # cell near the circle that does not see the point gets phi > 0 (outside the front),
+    # so the front cannot jump an obstacle corner next to the point; masked cells are skipped.
+    near = (phi <= 2.0 * cell_m) & traversable
+    ni, nj = np.nonzero(near)
+    if ni.size:
+        f = np.linspace(0.0, 1.0, 9)[None, :]
+        px = point_xy_m[0] + f * (xs[ni][:, None] - point_xy_m[0])
+        py = point_xy_m[1] + f * (ys[nj][:, None] - point_xy_m[1])
+        ci = np.clip(np.round((px - origin_xy_m[0]) / cell_m).astype(int), 0, X - 1)
+        cj = np.clip(np.round((py - origin_xy_m[1]) / cell_m).astype(int), 0, Y - 1)
+        hidden = ~traversable[ci, cj].all(axis=1)
+        phi[ni[hidden], nj[hidden]] = np.maximum(phi[ni[hidden], nj[hidden]], 0.0) + cell_m
+    seed = (phi <= 0) & traversable
+    if not seed.any():
         return np.full((X, Y), np.inf)
+    mask = ~traversable
     try:
         d = skfmm.distance(np.ma.MaskedArray(phi, mask), dx=cell_m)
     except ValueError:  # the zero contour is fully masked: nothing reachable
@@ -137,13 +149,13 @@ def bilinear_reachable(field: np.ndarray, ij: np.ndarray) -> np.ndarray:
     finite corners (weights renormalised); +inf where no corner is finite or outside."""
     X, Y = field.shape
     ij = np.where(np.isfinite(ij), ij, -1.0)  # NaN points land outside: +inf
-    i0 = np.floor(ij[:, 0]).astype(np.int64)
-    j0 = np.floor(ij[:, 1]).astype(np.int64)
-    fx = (ij[:, 0] - i0).astype(np.float32)
-    fy = (ij[:, 1] - j0).astype(np.float32)
-    inside = (i0 >= 0) & (j0 >= 0) & (i0 < X - 1) & (j0 < Y - 1)
-    i0c = np.clip(i0, 0, max(X - 2, 0))
-    j0c = np.clip(j0, 0, max(Y - 2, 0))
+    # The last row/column is inside too (a goal on the crop's edge): the cell below it is
+    # the interpolation base there, with weight 1 on the edge.
+    inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] <= X - 1) & (ij[:, 1] <= Y - 1)
+    i0c = np.clip(np.floor(ij[:, 0]).astype(np.int64), 0, max(X - 2, 0))
+    j0c = np.clip(np.floor(ij[:, 1]).astype(np.int64), 0, max(Y - 2, 0))
+    fx = (ij[:, 0] - i0c).astype(np.float32)
+    fy = (ij[:, 1] - j0c).astype(np.float32)
     acc = np.zeros(len(ij), np.float32)
     wsum = np.zeros(len(ij), np.float32)
     for di, dj, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
@@ -210,11 +222,11 @@ class GeodesicFields:
         G, X, Y = F.shape
         origin = torch.tensor(self.origin_xy_m, dtype=torch.float32, device=dev)
         ij = (points_xy_m.to(torch.float32) - origin) / self.cell_m
-        i0 = torch.floor(ij[..., 0]).long()
-        j0 = torch.floor(ij[..., 1]).long()
-        fx, fy = ij[..., 0] - i0, ij[..., 1] - j0
-        inside = (i0 >= 0) & (j0 >= 0) & (i0 < X - 1) & (j0 < Y - 1)
-        i0c, j0c = i0.clamp(0, X - 2), j0.clamp(0, Y - 2)
+        inside = (ij[..., 0] >= 0) & (ij[..., 1] >= 0) & (ij[..., 0] <= X - 1) & (ij[..., 1] <= Y - 1)
+        ijs = torch.nan_to_num(ij, nan=-1.0)
+        i0c = torch.floor(ijs[..., 0]).long().clamp(0, X - 2)
+        j0c = torch.floor(ijs[..., 1]).long().clamp(0, Y - 2)
+        fx, fy = ijs[..., 0] - i0c, ijs[..., 1] - j0c
         g = goal_ids.long().reshape(-1, 1).expand_as(i0c)
         acc = torch.zeros_like(fx)
         wsum = torch.zeros_like(fx)

@@ -85,12 +85,21 @@ class SceneMaps:
 
 
 def _grid_from_config(bounds_m: np.ndarray, cfg: MapsConfig):
+    """Grid covering the bounds plus margin, with voxel centres on the world lattice
+    (multiples of the voxel size): maps built from different sources of one scene (OBJ in
+    metres, USD in centimetres) then share their grid exactly, not up to float rounding."""
     from sidp_data.esdf import VoxelGrid
 
+    h = cfg.voxel_size_m
     if cfg.bounds_m is not None:
-        b = np.asarray(cfg.bounds_m, float).reshape(2, 3)
-        return VoxelGrid.around(b, cfg.voxel_size_m, margin_m=0.0)
-    return VoxelGrid.around(bounds_m, cfg.voxel_size_m, margin_m=cfg.margin_m)
+        b, margin = np.asarray(cfg.bounds_m, float).reshape(2, 3), 0.0
+    else:
+        b, margin = np.asarray(bounds_m, float), cfg.margin_m
+    # Round to 1e-4 voxel first so float32 noise in the bounds (USD in cm) does not move a lattice point.
+    lo = np.floor(np.round((b[0] - margin) / h, 4)) * h
+    hi = np.ceil(np.round((b[1] + margin) / h, 4)) * h
+    shape = tuple(int(v) for v in np.round((hi - lo) / h).astype(np.int64) + 1)
+    return VoxelGrid(tuple(lo.tolist()), h, shape)
 
 
 def check_budget(grid, cfg: MapsConfig, where) -> None:
@@ -227,6 +236,10 @@ def build_scene_maps(store, scene_id: str, cfg: MapsConfig, *, mesh: Path | None
     stats = {**res.stats, "seconds": time.perf_counter() - t0, "n_seeds": int(len(seeds_m)),
              "seed_source": res.seed_source, "traversable_cells": int(trav.sum()), "islands": int(island.max())}
     if not trav.any():
+        if res.seed_source == "boundary":
+            raise InputDataError(path, f"no traversable cell in scene '{scene_id}': with no seed, free space is what the "
+                                       "volume's outer boundary reaches, and this mesh looks closed (a building with a roof); "
+                                       "give a free point inside with --seed-point x,y,z")
         raise InputDataError(path, f"no traversable cell for robot radius {cfg.robot_radius_m} m in scene '{scene_id}'")
     return SceneMaps(scene_id, res, clearance, trav, island, src, stats)
 

@@ -53,3 +53,18 @@ def ground_truth(synth_root: Path, scene: str = "scene_0000"):
     meta = json.loads((gt_dir / "scene.json").read_text())
     arrays = dict(np.load(gt_dir / "episodes.npz"))
     return meta, arrays
+
+
+@pytest.fixture(scope="session")
+def store_maps(store_v05, tmp_path_factory) -> Path:
+    """The v0.5 store with ESDF, navigation maps and goals (a copy: other fixtures stay pristine)."""
+    import shutil
+
+    from sidp_data.goals import GoalConfig, sample_goals
+    from sidp_data.maps import MapsConfig, build_esdf
+
+    dst = tmp_path_factory.mktemp("stores_maps") / "maps"
+    shutil.copytree(store_v05, dst)
+    build_esdf(dst, MapsConfig(voxel_size_m=0.1))
+    sample_goals(dst, GoalConfig(goals_per_start=6, agnostic_per_start=2, seed=0))
+    return dst

@@ -183,3 +183,62 @@ def test_torch_lookup_matches_numpy():
     for g in range(2):
         want = F.field(g).distance(pts[g])
         np.testing.assert_allclose(got[g], want, rtol=1e-5)
+
+
+# -- through the store ------------------------------------------------------------------
+def test_store_goals_and_fields(store_maps):
+    import sidp_data
+
+    store = sidp_data.open_store(store_maps)
+    for sid in store.scenes:
+        goals = store.goals(sid).to_pylist()
+        nav = store.nav(sid)
+        starts = {r["start_id"]: r for r in store.start_table(sid).to_pylist()}
+        assert {g["kind"] for g in goals} == {"point", "agnostic"}
+        for g in goals:
+            ij = nav.to_cell([[g["goal_x_m"], g["goal_y_m"]]])[0]
+            st = starts[g["start_id"]]
+            sij = nav.to_cell([[st["base_x_m"], st["base_y_m"]]])[0]
+            assert nav.traversable[ij[0], ij[1]] and nav.island[ij[0], ij[1]] == nav.island[sij[0], sij[1]]
+            f = store.geodesic(sid, g["goal_id"])
+            at_goal, at_start = f.distance(np.array([[g["goal_x_m"], g["goal_y_m"]], [st["base_x_m"], st["base_y_m"]]]))
+            assert at_goal < 0.1
+            assert at_start == pytest.approx(g["geodesic_m"], abs=0.05 + 0.01 * g["geodesic_m"])
+
+
+def test_same_seed_identical_tables_through_the_store(store_v05, tmp_path):
+    import shutil
+
+    import sidp_data
+    from sidp_data.goals import sample_goals
+    from sidp_data.maps import MapsConfig, build_esdf
+
+    tables = []
+    for run in ("a", "b"):
+        dst = tmp_path / run
+        shutil.copytree(store_v05, dst)
+        build_esdf(dst, MapsConfig(voxel_size_m=0.1))
+        sample_goals(dst, GoalConfig(goals_per_start=5, agnostic_per_start=2, seed=9))
+        s = sidp_data.open_store(dst)
+        tables.append([s.goals(sid) for sid in s.scenes])
+    assert all(a.equals(b) for a, b in zip(*tables))
+
+
+def test_scene_without_maps_is_named(store_v05):
+    from sidp_data.errors import StoreError
+    from sidp_data.goals import sample_goals
+
+    with pytest.raises(StoreError, match="synth_d435i__scene_0000' has no navigation maps"):
+        sample_goals(store_v05, GoalConfig())
+
+
+def test_goals_lookup_speed_is_vectorised(store_maps):
+    """Not a timing test: a million points go through one call without a Python loop."""
+    import sidp_data
+
+    store = sidp_data.open_store(store_maps)
+    sid = store.scenes[0]
+    f = store.geodesic(sid, 0)
+    pts = np.random.default_rng(0).uniform(0, 8, (1_000_000, 2))
+    d = f.distance(pts)
+    assert d.shape == (1_000_000,) and not np.isnan(d).any()

@@ -1,0 +1,191 @@
+"""Benchmark of ``sidp_data.esdf``: speed, memory and accuracy on a synthetic furnished room.
+
+Scene: a 10 x 10 x 3 m room of 0.1 m thick box walls, floor and ceiling, with furniture boxes
+and cylinders, subdivided to >= 100k faces (trimesh.creation, concatenated: a box soup with
+coincident and overlapping faces, like converted scene meshes). A seed point inside the room
+stands for a robot start pose. Two grids at 0.05 m: the default one around the mesh (0.5 m
+margin, 4.3 M voxels) and the room's inside (200 x 200 x 60 = 2.4 M voxels).
+
+Printed per grid: end-to-end time and voxels/s of ``esdf_from_mesh`` (default exact mode and
+a band mode), Open3D ``compute_signed_distance`` over the same voxel centres in the same run
+and the speed ratio, accuracy against Open3D ``compute_distance`` (exact unsigned distance) at
+voxels at least one voxel from the surface, sign disagreements of Open3D's ray parity with the
+flood fill, peak memory per voxel (tracemalloc: numpy arrays; ru_maxrss: the process, Open3D
+included), and ``sample_trilinear`` points/s.
+
+Run: ``python benchmarks/bench_esdf.py`` (about a minute on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sidp_data.esdf import EsdfConfig, VoxelGrid, esdf_from_mesh, sample_trilinear  # noqa: E402
+
+ROOM_M = (10.0, 10.0, 3.0)
+WALL_M = 0.1
+SEED_M = np.array([[5.0, 5.0, 1.5]])
+
+
+def furnished_room(min_faces: int = 100_000, ceiling: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3) float64, (F, 3) int64: the benchmark room, subdivided to at least ``min_faces``."""
+    import trimesh
+    from trimesh.transformations import rotation_matrix, translation_matrix
+
+    lx, ly, lz = ROOM_M
+    t = WALL_M
+    parts = [trimesh.creation.box((lx, ly, t), translation_matrix((lx / 2, ly / 2, -t / 2)))]
+    if ceiling:
+        parts.append(trimesh.creation.box((lx, ly, t), translation_matrix((lx / 2, ly / 2, lz + t / 2))))
+    for centre, extent in [
+        ((lx / 2, -t / 2, lz / 2), (lx + 2 * t, t, lz)),
+        ((lx / 2, ly + t / 2, lz / 2), (lx + 2 * t, t, lz)),
+        ((-t / 2, ly / 2, lz / 2), (t, ly, lz)),
+        ((lx + t / 2, ly / 2, lz / 2), (t, ly, lz)),
+    ]:
+        parts.append(trimesh.creation.box(extent, translation_matrix(centre)))
+    rng = np.random.default_rng(0)
+    for _ in range(8):  # furniture boxes, some rotated about z, standing on the floor
+        c = rng.uniform(1, 9, 2)
+        if np.hypot(*(c - SEED_M[0, :2])) < 1.5:
+            c = c + 2.0
+        e = rng.uniform(0.3, 1.5, 3)
+        T = translation_matrix((c[0], c[1], e[2] / 2)) @ rotation_matrix(rng.uniform(0, np.pi), (0, 0, 1))
+        parts.append(trimesh.creation.box(e, T))
+    for _ in range(6):  # cylinders (table legs, bins)
+        c = rng.uniform(1, 9, 2)
+        if np.hypot(*(c - SEED_M[0, :2])) < 1.5:
+            c = c + 2.0
+        r, hgt = rng.uniform(0.1, 0.4), rng.uniform(0.4, 2.0)
+        parts.append(trimesh.creation.cylinder(radius=r, height=hgt, sections=64,
+                                               transform=translation_matrix((c[0], c[1], hgt / 2))))
+    m = trimesh.util.concatenate(parts)
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    while len(f) < min_faces:
+        v, f = trimesh.remesh.subdivide(v, f)
+    return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
+
+
+def best_of(n, fn):
+    times, out = [], None
+    for _ in range(n):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return min(times), out
+
+
+def peak_memory(fn):
+    """(tracemalloc peak bytes, ru_maxrss increase bytes) of one call of ``fn``."""
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    tracemalloc.start()
+    out = fn()
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    del out
+    return peak, (rss1 - rss0) * 1024  # ru_maxrss is in KiB on Linux
+
+
+def accuracy(esdf_m, d_exact, h):
+    """max, p99.9, p99 of | |esdf| - d | / h at voxels with d >= h."""
+    far = d_exact >= h
+    err = np.abs(np.abs(esdf_m[far]) - d_exact[far]) / h
+    return float(err.max()), float(np.percentile(err, 99.9)), float(np.percentile(err, 99))
+
+
+def bench_grid(name, v, f, grid, repeat, band_voxels):
+    import open3d as o3d
+
+    h = grid.voxel_size_m
+    print(f"\n== {name}: grid {grid.shape} = {grid.n_voxels / 1e6:.2f} M voxels at {h} m, {len(f):,} faces")
+    exact_cfg = EsdfConfig(voxel_size_m=h)
+    band_cfg = EsdfConfig(voxel_size_m=h, exact_band_voxels=band_voxels)
+
+    # Memory first, while the process high-water mark is still low.
+    tm_peak, rss_inc = peak_memory(lambda: esdf_from_mesh(v, f, exact_cfg, seeds_m=SEED_M, grid=grid))
+    print(f"peak memory (exact mode): tracemalloc {tm_peak / grid.n_voxels:.1f} B/voxel, "
+          f"ru_maxrss increase {max(rss_inc, 0) / grid.n_voxels:.1f} B/voxel (Open3D and the process included)")
+
+    t_exact, res = best_of(repeat, lambda: esdf_from_mesh(v, f, exact_cfg, seeds_m=SEED_M, grid=grid))
+    t_band, res_band = best_of(repeat, lambda: esdf_from_mesh(v, f, band_cfg, seeds_m=SEED_M, grid=grid))
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    centres = o3d.core.Tensor(grid.centers().reshape(-1, 3))
+    t_o3d, sdf_o3d = best_of(repeat, lambda: scene.compute_signed_distance(centres).numpy().reshape(grid.shape))
+    d_exact = scene.compute_distance(centres).numpy().reshape(grid.shape)
+
+    st = res.stats
+    print(f"esdf_from_mesh exact (default): {t_exact:.3f} s = {grid.n_voxels / t_exact / 1e6:.1f} M voxels/s "
+          f"[rasterise {st['rasterise_s']:.3f}, flood {st['flood_s']:.3f}, sign refine {st['sign_refine_s']:.3f}, "
+          f"distance {st['distance_s']:.3f} s]")
+    sb = res_band.stats
+    print(f"esdf_from_mesh band {band_voxels:g} voxels: {t_band:.3f} s = {grid.n_voxels / t_band / 1e6:.1f} M voxels/s "
+          f"[{sb['n_exact_queries'] / grid.n_voxels:.1%} of voxels exact; distance {sb['distance_s']:.3f} s]")
+    print(f"Open3D compute_signed_distance: {t_o3d:.3f} s = {grid.n_voxels / t_o3d / 1e6:.1f} M voxels/s")
+    print(f"speed ratio vs Open3D signed: exact {t_o3d / t_exact:.2f}x, band {t_o3d / t_band:.2f}x")
+    for label, r in (("exact", res), (f"band {band_voxels:g}", res_band)):
+        mx, p999, p99 = accuracy(r.esdf_m, d_exact, h)
+        print(f"accuracy {label}: | |esdf| - exact | at d >= h: max {mx:.3f}, p99.9 {p999:.3f}, p99 {p99:.3f} voxels")
+    # Outside the closed room is unreachable from the seed (occupied here, "outside" for ray
+    # parity): compare signs in the room's air only.
+    air = np.ones(grid.shape, dtype=bool)
+    for a in range(3):
+        c = grid.axis_centers(a)
+        view = [1, 1, 1]
+        view[a] = -1
+        air &= ((c > 0) & (c < ROOM_M[a])).reshape(view)
+    far = (d_exact >= h) & air
+    wrong = np.count_nonzero((sdf_o3d[far] > 0) != res.free[far])
+    print(f"signs in the room at d >= h: Open3D ray parity disagrees with the flood fill at {wrong:,} voxels "
+          f"({wrong / far.sum():.2%})")
+    print(f"free voxels {st['n_free_voxels']:,}, surface voxels {st['n_surface_voxels']:,}, "
+          f"samples {st['n_surface_samples']:,}, sign-refined {st['sign_refine_flipped']:,}")
+    return res
+
+
+def bench_trilinear(res, sizes):
+    grid = res.grid
+    rng = np.random.default_rng(1)
+    lo, hi = grid.bounds_m
+    span = hi - lo
+    for n in sizes:
+        # 10 % of the points outside the volume, to include the masking path.
+        pts = rng.uniform(lo - 0.05 * span, hi + 0.05 * span, (n, 3))
+        sample_trilinear(res.esdf_m, grid, pts[:1000], 10.0)
+        t, _ = best_of(3, lambda: sample_trilinear(res.esdf_m, grid, pts, 10.0))
+        print(f"sample_trilinear N={n:.0e}: {t:.3f} s = {n / t / 1e6:.1f} M points/s")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3, help="runs per timing; the best is reported")
+    ap.add_argument("--band-voxels", type=float, default=1.0, help="exact_band_voxels of the band mode")
+    ap.add_argument("--min-faces", type=int, default=100_000)
+    args = ap.parse_args(argv)
+    print(f"cpus: {os.cpu_count()}")
+    t = time.perf_counter()
+    v, f = furnished_room(args.min_faces)
+    print(f"scene: {len(v):,} vertices, {len(f):,} faces, built in {time.perf_counter() - t:.1f} s")
+    h = 0.05
+    bounds = np.stack([v.min(0), v.max(0)])
+    inside = VoxelGrid((h / 2, h / 2, h / 2), h, (200, 200, 60))  # the room's air, 2.4 M voxels
+    bench_grid("room inside", v, f, inside, args.repeat, args.band_voxels)
+    res = bench_grid("default grid around the mesh", v, f, VoxelGrid.around(bounds, h, 0.5),
+                     args.repeat, args.band_voxels)
+    bench_trilinear(res, (10**6, 10**7))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,808 @@
+"""Signed Euclidean distance fields (ESDF) of a scene on a voxel grid, from a mesh or obstacle points.
+
+Conventions (``data/README.md``): world frame z-up, metres. ``origin_m`` is the *centre* of
+voxel (0, 0, 0); voxel (i, j, k) is centred at ``origin_m + voxel_size_m * (i, j, k)``; arrays
+are indexed ``[x, y, z]``. ESDF sign: positive in free space, negative inside obstacles.
+
+Glossary of shapes: ``X, Y, Z`` grid shape, ``V`` vertices, ``F`` faces, ``N`` points,
+``h`` the voxel size in metres.
+
+Method (``esdf_from_mesh``), chosen by measurement (``benchmarks/bench_esdf.py``):
+
+1. **Surface voxels.** Points are laid on every triangle in rows, so that every point of the
+   surface has a sample within ``SAMPLE_COVER_RADIUS_VOXELS = 0.45`` voxels; the voxels holding a
+   sample are the surface voxels. Why that is watertight: when a segment between two
+   face-adjacent voxel centres crosses the surface at p, the ball of radius h/2 around p lies
+   inside those two voxels, so the sample within 0.45 h of p marks one of them. A 6-connected
+   flood fill therefore cannot step across any surface, however thin (a 0.1 m wall at 0.05 m).
+2. **Free space = reachability, not ray parity.** Ray parity (Open3D
+   ``compute_signed_distance``, trimesh) breaks on open scans and coincident faces. Free space
+   is the set of non-surface voxels 6-connected to a seed (given points, or the grid's outer
+   boundary when there are none). Surface voxels whose centre a ray test proves to lie on the
+   seeds' side (a segment to a free neighbour that crosses no triangle) are free too, so the
+   sign is right at voxel centres, not only one voxel away from the surface. Everything not
+   reached counts as occupied.
+3. **Distances.** By default the unsigned distance at every voxel centre is exact
+   (Open3D ``RaycastingScene.compute_distance``). Grid transforms were measured and do not
+   meet the half-voxel contract far from the surface: the distance to the nearest surface
+   voxel (``edt``) is off by up to about 0.8 voxel at any distance (its error is set by
+   where the surface cuts the voxels it marks, and that offset does not fade with distance;
+   convex corners are the worst), and a feature transform with closest points still left
+   0.6-0.9 voxel errors at the selection boundaries. With a finite
+   ``EsdfConfig.exact_band_voxels`` the exact distance is only computed within that band and
+   the ``edt`` distance to the surface voxels is used beyond (error bounded by
+   ``EDT_FAR_FIELD_ERROR_BOUND_VOXELS``; see the benchmark for measured figures).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sidp_data.errors import InputDataError
+
+__all__ = [
+    "VoxelGrid",
+    "EsdfConfig",
+    "EsdfResult",
+    "esdf_from_mesh",
+    "esdf_from_points",
+    "sample_trilinear",
+    "surface_samples",
+    "SAMPLE_COVER_RADIUS_VOXELS",
+    "EDT_FAR_FIELD_ERROR_BOUND_VOXELS",
+    "POINTS_DEFAULT_BAND_VOXELS",
+]
+
+# Every surface point has a sample within this many voxels. Must stay below 0.5 (the
+# watertightness argument in the module docstring); 0.45 leaves room for float32 rounding.
+SAMPLE_COVER_RADIUS_VOXELS = 0.45
+# Row layout that reaches that cover radius with the fewest samples: a point between two rows
+# is at most one row spacing from the longer row and half a sample spacing along it, so
+# r^2 = s_row^2 + (s_along / 2)^2; s_row * s_along is smallest at s_row = r / sqrt(2).
+_ROW_SPACING_VOXELS = SAMPLE_COVER_RADIUS_VOXELS / math.sqrt(2.0)
+_ALONG_SPACING_VOXELS = SAMPLE_COVER_RADIUS_VOXELS * math.sqrt(2.0)
+
+# |edt distance to surface voxels - exact distance| <= this, in voxels: a surface voxel centre
+# is within sqrt(3)/2 of a surface point (upper side), and every surface point is within
+# SAMPLE_COVER_RADIUS + sqrt(3)/2 of a surface voxel centre (lower side).
+EDT_FAR_FIELD_ERROR_BOUND_VOXELS = SAMPLE_COVER_RADIUS_VOXELS + math.sqrt(3.0) / 2.0
+
+# esdf_from_points: exact distances within this many voxels of the obstacle voxels when the
+# config asks for exact everywhere (see its docstring for why not everywhere).
+POINTS_DEFAULT_BAND_VOXELS = 3.0
+
+# Points per vectorised batch: bounds the temporaries of sampling (~70 bytes per point) and of
+# distance queries (~30 bytes per point) independently of the grid size; big enough that the
+# per-call overhead of numpy and Open3D stays under a few percent.
+_BATCH_POINTS = 1 << 18
+# Points this close (in voxels) outside the hull of the voxel centres still sample the hull's
+# face: float rounding of a point computed at an outer centre must not turn it "outside".
+_HULL_TOL_VOXELS = 1e-6
+# Threads for numpy work that releases the GIL (the target machine has 2 cores).
+_N_THREADS = 2
+# A surface voxel is at most ~3 voxels thick (oblique planes), so its free side is reached
+# from the flood-filled free space in at most 3 steps; more rounds would only let a sub-voxel
+# hole in an open mesh leak sign along the surface shell.
+_SIGN_REFINE_ROUNDS = 3
+# Sign-test segments reach this far (in voxels) past both centres. A hit exactly at an end
+# point is not reliably reported, so without it a centre lying on a face would flip to free
+# and then, as a ray origin on that face, let the sign through it. With it, such centres stay
+# occupied (their sign is moot, |d| < 5e-5 m at 0.05 m voxels) and block.
+_RAY_OVERSHOOT = 1e-3
+# Closed-mesh detection: a surface voxel farther than this from the boundary-reached free
+# space is hidden inside the mesh (inner walls, floors, furniture of a closed building). A
+# solid obstacle's surface shell is at most ~2 voxels thick, so none of its voxels is hidden.
+_CLOSED_HIDDEN_DEPTH_VOXELS = 2.5
+# ... and a closed building hides far more than this share of its surface voxels.
+_CLOSED_HIDDEN_SURFACE_FRACTION = 0.01
+
+
+@dataclass(frozen=True)
+class VoxelGrid:
+    """A regular grid of voxels; ``origin_m`` is the centre of voxel (0, 0, 0).
+
+    Voxel (i, j, k) is centred at ``origin_m + voxel_size_m * (i, j, k)``; arrays on the grid
+    have shape ``(X, Y, Z) = shape`` and are indexed ``[x, y, z]``.
+    """
+
+    origin_m: tuple[float, float, float]
+    voxel_size_m: float
+    shape: tuple[int, int, int]
+
+    def __post_init__(self):
+        origin = tuple(float(v) for v in self.origin_m)
+        if len(origin) != 3 or not all(math.isfinite(v) for v in origin):
+            raise ValueError(f"VoxelGrid.origin_m must be 3 finite numbers, got {self.origin_m!r}")
+        h = float(self.voxel_size_m)
+        if not (math.isfinite(h) and h > 0):
+            raise ValueError(f"VoxelGrid.voxel_size_m must be a finite number > 0, got {self.voxel_size_m!r}")
+        shape = tuple(int(v) for v in self.shape)
+        if len(shape) != 3 or min(shape) < 1 or shape != tuple(self.shape):
+            raise ValueError(f"VoxelGrid.shape must be 3 integers >= 1, got {self.shape!r}")
+        object.__setattr__(self, "origin_m", origin)
+        object.__setattr__(self, "voxel_size_m", h)
+        object.__setattr__(self, "shape", shape)
+
+    @classmethod
+    def around(cls, bounds_m: np.ndarray, voxel_size_m: float, margin_m: float = 0.5) -> "VoxelGrid":
+        """The grid whose voxel centres cover ``bounds_m`` (2, 3) [min; max] plus ``margin_m``."""
+        b = np.asarray(bounds_m, dtype=np.float64)
+        if b.shape != (2, 3) or not np.all(np.isfinite(b)) or np.any(b[1] < b[0]):
+            raise ValueError(f"bounds_m must be a finite (2, 3) array [min; max], got {bounds_m!r}")
+        h = float(voxel_size_m)
+        if not (math.isfinite(h) and h > 0):
+            raise ValueError(f"voxel_size_m must be a finite number > 0, got {voxel_size_m!r}")
+        if not (math.isfinite(margin_m) and margin_m >= 0):
+            raise ValueError(f"margin_m must be a finite number >= 0, got {margin_m!r}")
+        lo = b[0] - margin_m
+        # The last centre lies at or beyond max + margin; the 1e-9 keeps an exact multiple from
+        # gaining a voxel through rounding.
+        n = np.ceil((b[1] + margin_m - lo) / h - 1e-9).astype(np.int64) + 1
+        return cls(tuple(lo.tolist()), h, tuple(int(v) for v in n))
+
+    @property
+    def n_voxels(self) -> int:
+        return int(self.shape[0]) * int(self.shape[1]) * int(self.shape[2])
+
+    @property
+    def bounds_m(self) -> np.ndarray:
+        """(2, 3) float64: the first and the last voxel centre."""
+        o = np.asarray(self.origin_m)
+        return np.stack([o, o + self.voxel_size_m * (np.asarray(self.shape) - 1)])
+
+    def axis_centers(self, axis: int) -> np.ndarray:
+        """(shape[axis],) float64 metres: the centre coordinates along one axis."""
+        return self.origin_m[axis] + self.voxel_size_m * np.arange(self.shape[axis], dtype=np.float64)
+
+    def centers(self) -> np.ndarray:
+        """(X, Y, Z, 3) float32 metres: every voxel centre. 12 bytes per voxel: not for hot paths."""
+        out = np.empty(self.shape + (3,), dtype=np.float32)
+        for a in range(3):
+            view = [1, 1, 1]
+            view[a] = self.shape[a]
+            out[..., a] = self.axis_centers(a).reshape(view)
+        return out
+
+    def centers_of(self, index: np.ndarray) -> np.ndarray:
+        """(N, 3) integer voxel indices -> (N, 3) float32 metres, their centres."""
+        return (np.asarray(self.origin_m) + self.voxel_size_m * np.asarray(index, dtype=np.float64)).astype(
+            np.float32
+        )
+
+    def world_to_index(self, points_m) -> np.ndarray:
+        """(N, 3) metres -> (N, 3) float64 continuous index coordinates (integers at centres)."""
+        p = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+        return (p - np.asarray(self.origin_m)) / self.voxel_size_m
+
+
+@dataclass(frozen=True)
+class EsdfConfig:
+    """How an ESDF is built; every field is validated, errors name the field and the value."""
+
+    voxel_size_m: float = 0.05
+    """Edge of a voxel, metres."""
+    margin_m: float = 0.5
+    """Free margin added around the mesh (or points) bounds when no grid is given, metres."""
+    max_voxels: int = 200_000_000
+    """Refuse grids larger than this (memory: about 10 bytes per voxel at peak)."""
+    exact_band_voxels: float = math.inf
+    """Exact distances at voxels within this many voxels of the surface, the edt estimate beyond
+    (error <= EDT_FAR_FIELD_ERROR_BOUND_VOXELS). inf (default): exact everywhere, which is what
+    the half-voxel accuracy contract needs."""
+    closed_free_fraction: float = 0.01
+    """Without seeds, a mesh whose boundary-reached free space covers less than this share of
+    its bounding box (and hides part of its surface) looks closed: ask for a seed. 0 disables."""
+
+    def __post_init__(self):
+        def bad(name, rule):
+            return ValueError(f"EsdfConfig.{name} must be {rule}, got {getattr(self, name)!r}")
+
+        if not _is_real(self.voxel_size_m) or not (math.isfinite(self.voxel_size_m) and self.voxel_size_m > 0):
+            raise bad("voxel_size_m", "a finite number > 0")
+        if not _is_real(self.margin_m) or not (math.isfinite(self.margin_m) and self.margin_m >= 0):
+            raise bad("margin_m", "a finite number >= 0")
+        if isinstance(self.max_voxels, bool) or not isinstance(self.max_voxels, (int, np.integer)) or self.max_voxels < 1:
+            raise bad("max_voxels", "an integer >= 1")
+        if not _is_real(self.exact_band_voxels) or math.isnan(self.exact_band_voxels) or self.exact_band_voxels < 0:
+            raise bad("exact_band_voxels", "a number >= 0 (inf = exact everywhere)")
+        if not _is_real(self.closed_free_fraction) or not (0 <= self.closed_free_fraction < 1):
+            raise bad("closed_free_fraction", "a number in [0, 1)")
+
+
+@dataclass
+class EsdfResult:
+    """An ESDF on ``grid``. ``esdf_m`` (X, Y, Z) float32 metres, + free / - occupied;
+    ``free`` (X, Y, Z) bool, the voxels reached from the seeds; ``seed_source`` is "given" or
+    "boundary"; ``stats`` holds timings (``*_s``) and counts."""
+
+    grid: VoxelGrid
+    esdf_m: np.ndarray
+    free: np.ndarray
+    seed_source: str
+    stats: dict = field(default_factory=dict)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+
+
+# --------------------------------------------------------------------------------------------
+# Input checks
+
+
+def _check_mesh(vertices_m, faces, source) -> tuple[np.ndarray, np.ndarray]:
+    v = np.asarray(vertices_m)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise InputDataError(source, f"mesh vertices must have shape (V, 3), got {v.shape}")
+    if f.size == 0:
+        raise InputDataError(source, "mesh has no faces")
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise InputDataError(source, f"mesh faces must be integer triangles (F, 3), got {f.dtype} {f.shape}")
+    v = v.astype(np.float64, copy=False)
+    n_bad = int(np.count_nonzero(~np.isfinite(v).all(axis=1)))
+    if n_bad:
+        raise InputDataError(source, f"mesh has {n_bad} vertices with NaN or infinite coordinates")
+    if f.min() < 0 or f.max() >= len(v):
+        raise InputDataError(source, f"mesh face indices must lie in [0, {len(v)}), got [{f.min()}, {f.max()}]")
+    return v, f.astype(np.int64, copy=False)
+
+
+def _check_points(points_m, source) -> np.ndarray:
+    p = np.asarray(points_m)
+    if p.size == 0:
+        raise InputDataError(source, "the point cloud has no obstacle points")
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputDataError(source, f"obstacle points must have shape (N, 3), got {p.shape}")
+    p = p.astype(np.float64, copy=False)
+    n_bad = int(np.count_nonzero(~np.isfinite(p).all(axis=1)))
+    if n_bad:
+        raise InputDataError(source, f"{n_bad} obstacle points have NaN or infinite coordinates")
+    return p
+
+
+def _check_budget(grid: VoxelGrid, config: EsdfConfig, source) -> None:
+    if grid.n_voxels > config.max_voxels:
+        raise InputDataError(
+            source,
+            f"the ESDF grid {grid.shape} has {grid.n_voxels:,} voxels, over max_voxels={config.max_voxels:,}; "
+            f"use a coarser --voxel-size-m (now {grid.voxel_size_m:g}) or tighter --bounds",
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Surface voxels
+
+
+def surface_samples(vertices: np.ndarray, faces: np.ndarray, row_spacing: float = _ROW_SPACING_VOXELS,
+                    along_spacing: float = _ALONG_SPACING_VOXELS):
+    """Yield (M, 3) float32 batches of points on the triangles ``vertices[faces]``, in the
+    vertices' units (V, 3), (F, 3).
+
+    Rows parallel to each triangle's longest edge, ``row_spacing`` apart, each sampled at most
+    ``along_spacing`` apart (ends included): every point of a triangle is within
+    sqrt(row_spacing^2 + (along_spacing / 2)^2) of a sample (0.45 voxel by default), slivers
+    included, with about area / (row_spacing * along_spacing) samples.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    # Faces per batch: bounds the row arrays (~200 bytes per row); rows are split again by points.
+    for f0 in range(0, len(faces), 1 << 16):
+        t = vertices[faces[f0 : f0 + (1 << 16)]]
+        e = np.stack([t[:, 1] - t[:, 0], t[:, 2] - t[:, 1], t[:, 0] - t[:, 2]], axis=1)
+        elen = np.sqrt(np.einsum("fij,fij->fi", e, e))
+        k = np.argmax(elen, axis=1)
+        # Rotate vertices so that edge (a, b) is the longest and c the apex.
+        order = np.stack([k, (k + 1) % 3, (k + 2) % 3], axis=1)
+        t = np.take_along_axis(t, order[:, :, None], axis=1)
+        a, b, c = t[:, 0], t[:, 1], t[:, 2]
+        base = np.take_along_axis(elen, k[:, None], axis=1)[:, 0]
+        area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        height = np.where(base > 0, area2 / np.maximum(base, 1e-300), 0.0)
+        n_rows = np.maximum(np.ceil(height / row_spacing), 1).astype(np.int64)  # row 0 .. n_rows
+        rows_per_face = n_rows + 1
+        face_of_row = np.repeat(np.arange(len(t)), rows_per_face)
+        first_row = np.cumsum(rows_per_face) - rows_per_face
+        k_row = np.arange(len(face_of_row)) - first_row[face_of_row]
+        frac = (k_row / n_rows[face_of_row])[:, None]
+        p0 = (a[face_of_row] + frac * (c - a)[face_of_row]).astype(np.float32)
+        d01 = (b - a)[face_of_row] * (1.0 - frac)  # p1 - p0: the row, parallel to the base
+        row_len = (1.0 - frac[:, 0]) * base[face_of_row]
+        d01 = d01.astype(np.float32)
+        n_pts = np.ceil(row_len / along_spacing).astype(np.int64) + 1
+        del face_of_row, k_row, frac, row_len
+        # Rows per batch such that a batch holds about _BATCH_POINTS samples.
+        cum = np.cumsum(n_pts)
+        r0 = 0
+        while r0 < len(n_pts):
+            done = cum[r0 - 1] if r0 else 0
+            r1 = max(int(np.searchsorted(cum, done + _BATCH_POINTS, side="right")), r0 + 1)
+            npr = n_pts[r0:r1]
+            row = np.repeat(np.arange(r0, r1, dtype=np.int32), npr)
+            start = np.cumsum(npr) - npr
+            j = np.arange(len(row), dtype=np.float32) - np.repeat(start.astype(np.float32), npr)
+            j /= np.maximum(npr - 1, 1).astype(np.float32)[row - r0]
+            pts = d01[row]
+            pts *= j[:, None]
+            pts += p0[row]
+            yield pts
+            r0 = r1
+
+
+def _rasterise_mesh(vertices_m: np.ndarray, faces: np.ndarray, grid: VoxelGrid) -> tuple[np.ndarray, int]:
+    """(X, Y, Z) bool: voxels holding a surface sample; and the number of samples."""
+    v_idx = grid.world_to_index(vertices_m)
+    surface = np.zeros(grid.shape, dtype=bool)
+    # Face chunks over two threads (numpy releases the GIL); both only ever write True into
+    # the shared mask, so their writes need no lock.
+    n_chunks = max(1, min(64, len(faces) // 4096))
+    bounds = np.linspace(0, len(faces), n_chunks + 1).astype(np.int64)
+
+    def work(i):
+        n = 0
+        for pts in surface_samples(v_idx, faces[bounds[i] : bounds[i + 1]]):
+            n += len(pts)
+            _mark_voxels(surface, pts)
+        return n
+
+    if n_chunks == 1:
+        return surface, work(0)
+    with ThreadPoolExecutor(max_workers=_N_THREADS) as ex:
+        n = sum(ex.map(work, range(n_chunks)))
+    return surface, n
+
+
+def _rasterise_points(points_m: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+    """(X, Y, Z) bool: voxels holding at least one of the (N, 3) points."""
+    surface = np.zeros(grid.shape, dtype=bool)
+    for i in range(0, len(points_m), _BATCH_POINTS):
+        _mark_voxels(surface, grid.world_to_index(points_m[i : i + _BATCH_POINTS]))
+    return surface
+
+
+def _mark_voxels(mask: np.ndarray, pts_idx: np.ndarray) -> None:
+    """Set ``mask`` at the voxels holding the (N, 3) points given in index coordinates."""
+    X, Y, Z = mask.shape
+    ijk = np.rint(pts_idx)
+    # Range test before the integer cast: far-away points must not wrap around int32.
+    inside = np.all((ijk >= 0) & (ijk <= np.array([X - 1, Y - 1, Z - 1], dtype=ijk.dtype)), axis=1)
+    ijk = (ijk if inside.all() else ijk[inside]).astype(np.int32)
+    flat = ijk[:, 0].astype(np.int64)
+    flat *= Y
+    flat += ijk[:, 1]
+    flat *= Z
+    flat += ijk[:, 2]
+    mask.reshape(-1)[flat] = True
+
+
+# --------------------------------------------------------------------------------------------
+# Free space
+
+
+def _flood_free(surface: np.ndarray, grid: VoxelGrid, seeds_m, source, stats: dict) -> tuple[np.ndarray, str]:
+    """(X, Y, Z) bool: non-surface voxels 6-connected to a seed; and the seed source."""
+    from scipy import ndimage
+
+    labels, n_labels = ndimage.label(~surface, structure=ndimage.generate_binary_structure(3, 1))
+    if seeds_m is None:
+        seed_source = "boundary"
+        faces_lab = [labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]]
+        keep_labels = np.unique(np.concatenate([x.ravel() for x in faces_lab]))
+        keep_labels = keep_labels[keep_labels > 0]
+        if len(keep_labels) == 0:
+            raise InputDataError(source, "the mesh covers the whole grid boundary: no free space to seed; "
+                                 "give a seed (--seed-point x,y,z) or a larger --margin-m")
+    else:
+        seed_source = "given"
+        s = np.asarray(seeds_m, dtype=np.float64)
+        if s.ndim != 2 or s.shape[1] != 3 or len(s) == 0:
+            raise InputDataError(source, f"seed points must have shape (N, 3) with N >= 1, got {s.shape}")
+        finite = np.isfinite(s).all(axis=1)
+        ijk = np.rint(grid.world_to_index(np.where(finite[:, None], s, 0.0))).astype(np.int64)
+        inside = finite & np.all((ijk >= 0) & (ijk < np.asarray(grid.shape)), axis=1)
+        lab = labels[ijk[inside, 0], ijk[inside, 1], ijk[inside, 2]]
+        stats["seeds_given"] = int(len(s))
+        stats["seeds_skipped_outside"] = int(np.count_nonzero(~inside))
+        stats["seeds_skipped_surface"] = int(np.count_nonzero(lab == 0))
+        keep_labels = np.unique(lab[lab > 0])
+        stats["seeds_used"] = int(np.count_nonzero(lab > 0))
+        if len(keep_labels) == 0:
+            raise InputDataError(
+                source,
+                f"none of the {len(s)} seed points is usable ({stats['seeds_skipped_outside']} outside the grid "
+                f"or not finite, {stats['seeds_skipped_surface']} on the surface); give a point in free space",
+            )
+    keep = np.zeros(n_labels + 1, dtype=bool)
+    keep[keep_labels] = True
+    return keep[labels], seed_source
+
+
+def _check_not_closed(free: np.ndarray, surface: np.ndarray, grid: VoxelGrid, bounds_m: np.ndarray,
+                      config: EsdfConfig, source, stats: dict, what: str) -> None:
+    """Raise when boundary seeding leaves the inside of a closed building occupied."""
+    lo = np.clip(np.ceil(grid.world_to_index(bounds_m[0:1])[0]).astype(np.int64), 0, np.asarray(grid.shape) - 1)
+    hi = np.clip(np.floor(grid.world_to_index(bounds_m[1:2])[0]).astype(np.int64), 0, np.asarray(grid.shape) - 1)
+    box = free[lo[0] : hi[0] + 1, lo[1] : hi[1] + 1, lo[2] : hi[2] + 1]
+    frac = float(box.mean()) if box.size else 1.0
+    stats["free_fraction_in_bounds"] = frac
+    if frac >= config.closed_free_fraction:
+        return
+    # A solid obstacle is also unreached inside; a closed building hides surfaces (inner walls,
+    # floors, furniture) away from the free space outside it.
+    import edt
+
+    depth = edt.edt(~free, parallel=_N_THREADS)  # voxels to the nearest free voxel
+    hidden = float(np.count_nonzero(surface & (depth > _CLOSED_HIDDEN_DEPTH_VOXELS))) / max(
+        1, int(np.count_nonzero(surface)))
+    stats["hidden_surface_fraction"] = hidden
+    if hidden > _CLOSED_HIDDEN_SURFACE_FRACTION:
+        raise InputDataError(
+            source,
+            f"the {what} looks closed: free space seeded from the grid boundary covers {100 * frac:.2g}% of its "
+            f"bounds and {100 * hidden:.2g}% of its surface is enclosed; give a seed point in free space "
+            f"inside it (--seed-point x,y,z)",
+        )
+
+
+def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: VoxelGrid, stats: dict) -> None:
+    """Mark free the surface voxels whose centre a free neighbour sees without crossing a triangle.
+
+    In place on ``free``. Only surface voxels change, so a wrong ray test can move the sign by
+    at most the surface shell (< 1 voxel of distance), never open a path into an obstacle.
+    """
+    import open3d as o3d
+
+    h = grid.voxel_size_m
+    X, Y, Z = grid.shape
+    free_flat = free.reshape(-1)
+    # Work on the flat indices of the surface voxels only (a few % of the grid).
+    cand = np.flatnonzero(surface.reshape(-1) & ~free_flat)
+    n_rays = n_flipped = rounds = 0
+    strides = (Y * Z, Z, 1)
+    for rounds in range(1, _SIGN_REFINE_ROUNDS + 1):
+        if len(cand) == 0:
+            break
+        ijk = np.stack(np.unravel_index(cand, grid.shape), axis=1)
+        decided = np.zeros(len(cand), dtype=bool)
+        for axis in range(3):
+            for step in (1, -1):
+                # Candidates whose neighbour at -step along the axis is free: ray from that
+                # neighbour's centre to the candidate's centre.
+                has_nb = ijk[:, axis] >= 1 if step == 1 else ijk[:, axis] <= grid.shape[axis] - 2
+                sel = np.flatnonzero(has_nb & ~decided)
+                sel = sel[free_flat[cand[sel] - step * strides[axis]]]
+                if len(sel) == 0:
+                    continue
+                rays = np.zeros((len(sel), 6), dtype=np.float32)
+                rays[:, :3] = grid.centers_of(ijk[sel])
+                rays[:, axis] -= step * h * (1.0 + _RAY_OVERSHOOT)
+                rays[:, 3 + axis] = step * h
+                blocked = scene.test_occlusions(
+                    o3d.core.Tensor(rays), tnear=0.0, tfar=1.0 + 2.0 * _RAY_OVERSHOOT).numpy()
+                n_rays += len(sel)
+                ok = sel[~blocked]
+                decided[ok] = True
+                # Gauss-Seidel: later directions of this round already see these as free.
+                free_flat[cand[ok]] = True
+        n_flipped += int(np.count_nonzero(decided))
+        if not decided.any():
+            break
+        cand = cand[~decided]
+    stats["sign_refine_rays"] = int(n_rays)
+    stats["sign_refine_flipped"] = int(n_flipped)
+    stats["sign_refine_rounds"] = int(rounds)
+
+
+# --------------------------------------------------------------------------------------------
+# Distances
+
+
+def _open3d_scene(vertices_m: np.ndarray, faces: np.ndarray):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.ascontiguousarray(vertices_m, dtype=np.float32)),
+        o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
+    )
+    return scene
+
+
+def _slab_centers(grid: VoxelGrid, x0: int, x1: int) -> np.ndarray:
+    """(x1 - x0, Y, Z, 3) float32 centres of a slab of x-slices."""
+    X, Y, Z = grid.shape
+    out = np.empty((x1 - x0, Y, Z, 3), dtype=np.float32)
+    out[..., 0] = grid.axis_centers(0)[x0:x1].reshape(-1, 1, 1)
+    out[..., 1] = grid.axis_centers(1).reshape(1, -1, 1)
+    out[..., 2] = grid.axis_centers(2).reshape(1, 1, -1)
+    return out
+
+
+def _exact_distance_all(unsigned_query, grid: VoxelGrid) -> tuple[np.ndarray, int]:
+    """(X, Y, Z) float32: ``unsigned_query((N, 3) float32) -> (N,)`` at every voxel centre."""
+    X, Y, Z = grid.shape
+    out = np.empty(grid.shape, dtype=np.float32)
+    step = max(1, _BATCH_POINTS // (Y * Z))
+    for x0 in range(0, X, step):
+        x1 = min(X, x0 + step)
+        c = _slab_centers(grid, x0, x1)
+        out[x0:x1] = unsigned_query(c.reshape(-1, 3)).reshape(x1 - x0, Y, Z)
+    return out, grid.n_voxels
+
+
+def _band_distance(unsigned_query, grid: VoxelGrid, far_surface: np.ndarray, crop: tuple,
+                   band_voxels: float) -> tuple[np.ndarray, int]:
+    """(X, Y, Z) float32: edt distance to the surface voxels, exact within ``band_voxels`` of them.
+
+    ``far_surface[crop]`` is the grid's surface mask; ``far_surface`` may extend beyond the grid
+    so that surfaces just outside it count (see ``_far_field_surface``).
+    """
+    import edt
+
+    h = grid.voxel_size_m
+    e = edt.edt(~far_surface, anisotropy=(h, h, h), parallel=_N_THREADS)
+    out = np.ascontiguousarray(e[crop], dtype=np.float32)
+    del e
+    # Batches of x-slabs keep the index arrays of the band small.
+    X, Y, Z = grid.shape
+    step = max(1, _BATCH_POINTS // (Y * Z))
+    n = 0
+    limit = band_voxels * h
+    for x0 in range(0, X, step):
+        x1 = min(X, x0 + step)
+        slab = out[x0:x1]
+        ijk = np.argwhere(slab <= limit)
+        if len(ijk) == 0:
+            continue
+        slab[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = unsigned_query(grid.centers_of(ijk + [x0, 0, 0]))
+        n += len(ijk)
+    return out, n
+
+
+def _far_field_surface(rasterise, grid: VoxelGrid, bounds_m: np.ndarray, surface: np.ndarray,
+                       max_voxels: int):
+    """(mask, crop) for the edt far field, or None when it would exceed ``max_voxels``.
+
+    The edt only sees surface voxels of its own array, so a grid that crops the scene is
+    padded with the parts of the scene (``bounds_m``) that can be nearer to a grid voxel than
+    the grid's own surface: those within the grid's diagonal, since every voxel is closer than
+    that to any surface voxel inside the grid. ``rasterise(grid) -> mask``.
+    """
+    shape = np.asarray(grid.shape)
+    reach = int(np.ceil(np.sqrt(np.sum((shape - 1.0) ** 2)))) + 1
+    lo = np.floor(grid.world_to_index(bounds_m[0:1])[0]).astype(np.int64) - 1
+    hi = np.ceil(grid.world_to_index(bounds_m[1:2])[0]).astype(np.int64) + 1
+    lo = np.minimum(np.maximum(lo, -reach), 0)
+    hi = np.maximum(np.minimum(hi, shape - 1 + reach), shape - 1)
+    if np.all(lo == 0) and np.all(hi == shape - 1):
+        return surface, (slice(None),) * 3
+    pad_shape = tuple(int(v) for v in hi - lo + 1)
+    if int(np.prod(pad_shape)) > max_voxels:
+        return None
+    origin = np.asarray(grid.origin_m) + grid.voxel_size_m * lo
+    padded = rasterise(VoxelGrid(tuple(origin.tolist()), grid.voxel_size_m, pad_shape))
+    crop = tuple(slice(int(-lo[a]), int(-lo[a] + shape[a])) for a in range(3))
+    return padded, crop
+
+
+def _local_grid(grid: VoxelGrid) -> VoxelGrid:
+    """The same grid with its origin at (0, 0, 0): centres in coordinates relative to the origin."""
+    return VoxelGrid((0.0, 0.0, 0.0), grid.voxel_size_m, grid.shape)
+
+
+def _distances(query, local: VoxelGrid, surface: np.ndarray, rasterise, grid: VoxelGrid, bounds_m: np.ndarray,
+               config: EsdfConfig, stats: dict) -> np.ndarray:
+    """(X, Y, Z) float32 unsigned distances, exact or banded as ``config`` says.
+
+    ``query`` takes centres of ``local`` (relative to the origin); ``rasterise`` and
+    ``bounds_m`` are in world coordinates, as ``grid``.
+    """
+    if not math.isinf(config.exact_band_voxels):
+        far = _far_field_surface(rasterise, grid, bounds_m, surface, config.max_voxels)
+        if far is not None:
+            out, stats["n_exact_queries"] = _band_distance(query, local, far[0], far[1], config.exact_band_voxels)
+            stats["distance_mode"] = f"exact within {config.exact_band_voxels:g} voxels, edt beyond"
+            return out
+        stats["distance_mode_note"] = "band mode needs a padded grid over max_voxels: exact everywhere"
+    out, stats["n_exact_queries"] = _exact_distance_all(query, local)
+    stats["distance_mode"] = "exact"
+    return out
+
+
+def _apply_sign(dist: np.ndarray, free: np.ndarray) -> None:
+    """In place: dist (unsigned, float32) becomes + in free voxels and - elsewhere."""
+    np.negative(dist, out=dist, where=~free)
+
+
+# --------------------------------------------------------------------------------------------
+# Public API
+
+
+def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray | None = None,
+                   grid: VoxelGrid | None = None, source: str | Path | None = None) -> EsdfResult:
+    """ESDF of a triangle mesh: (V, 3) float metres, (F, 3) int vertex indices.
+
+    ``seeds_m`` (N, 3) metres: points known to be free (start poses, trajectory points). None:
+    the grid's outer boundary seeds free space, right for open meshes; a mesh that then looks
+    closed (a building with a roof) raises InputDataError asking for a seed. Seeds outside the
+    grid or on the surface are skipped and counted in ``stats``. ``grid``: None builds one
+    around the mesh with ``config.voxel_size_m`` and ``config.margin_m``. ``source``: the file
+    named in error messages. The mesh need not be watertight, oriented or free of duplicates.
+    """
+    t_start = time.perf_counter()
+    stats: dict = {}
+    v, f = _check_mesh(vertices_m, faces, source)
+    used = np.zeros(len(v), dtype=bool)
+    used[f.reshape(-1)] = True  # unreferenced vertices do not widen the grid
+    bounds = np.stack([v[used].min(axis=0), v[used].max(axis=0)])
+    if grid is None:
+        grid = VoxelGrid.around(bounds, config.voxel_size_m, config.margin_m)
+    _check_budget(grid, config, source)
+    stats.update(n_voxels=grid.n_voxels, n_faces=int(len(f)), shape=list(grid.shape))
+
+    t = time.perf_counter()
+    surface, n_samples = _rasterise_mesh(v, f, grid)
+    stats["n_surface_samples"] = n_samples
+    stats["n_surface_voxels"] = int(np.count_nonzero(surface))
+    if stats["n_surface_voxels"] == 0:
+        raise InputDataError(source, "the mesh does not intersect the ESDF grid")
+    stats["rasterise_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    free, seed_source = _flood_free(surface, grid, seeds_m, source, stats)
+    if seed_source == "boundary" and config.closed_free_fraction > 0:
+        _check_not_closed(free, surface, grid, bounds, config, source, stats, "mesh")
+    stats["flood_s"] = time.perf_counter() - t
+
+    # Open3D works in float32: the scene and every query are placed relative to the grid origin
+    # so that far-from-origin coordinates (UTM, 1e6 m: 0.06 m ulp) keep their precision.
+    t = time.perf_counter()
+    local = _local_grid(grid)
+    scene = _open3d_scene(v - np.asarray(grid.origin_m), f)
+    _refine_surface_sign(free, surface, scene, local, stats)
+    stats["sign_refine_s"] = time.perf_counter() - t  # includes Open3D's BVH build
+
+    t = time.perf_counter()
+    import open3d as o3d
+
+    def query(c):
+        return scene.compute_distance(o3d.core.Tensor(c)).numpy()
+
+    esdf_m = _distances(query, local, surface, lambda g: _rasterise_mesh(v, f, g)[0], grid, bounds, config, stats)
+    del surface
+    _apply_sign(esdf_m, free)
+    stats["distance_s"] = time.perf_counter() - t
+    stats["n_free_voxels"] = int(np.count_nonzero(free))
+    stats["total_s"] = time.perf_counter() - t_start
+    return EsdfResult(grid=grid, esdf_m=esdf_m, free=free, seed_source=seed_source, stats=stats)
+
+
+def esdf_from_points(obstacle_points_m, config: EsdfConfig, *, seeds_m: np.ndarray | None = None,
+                     grid: VoxelGrid | None = None, source: str | Path | None = None) -> EsdfResult:
+    """ESDF of an obstacle point cloud (N, 3) metres (e.g. InternData-N1 ``pointcloud.ply``
+    points of obstacle colour).
+
+    The voxels holding a point are the obstacle; free space is flood-filled from the seeds as
+    for meshes (a cloud sparser than about half a voxel has gaps that free space flows
+    through). Distances are to the nearest obstacle point: exact (KD-tree) within
+    ``config.exact_band_voxels`` of the obstacle voxels (``POINTS_DEFAULT_BAND_VOXELS`` when
+    that is inf), and beyond it the edt distance to the nearest obstacle voxel centre, off by
+    at most sqrt(3)/2 voxel (a point's distance to its voxel centre). Exact KD-tree queries
+    far from clustered points cost ~10 us each (20 s for a 1.5 M-voxel InternData-N1 slice),
+    and a cloud is no sharper than a voxel anyway.
+    """
+    t_start = time.perf_counter()
+    stats: dict = {}
+    p = _check_points(obstacle_points_m, source)
+    bounds = np.stack([p.min(axis=0), p.max(axis=0)])
+    if grid is None:
+        grid = VoxelGrid.around(bounds, config.voxel_size_m, config.margin_m)
+    _check_budget(grid, config, source)
+    stats.update(n_voxels=grid.n_voxels, n_points=int(len(p)), shape=list(grid.shape))
+
+    t = time.perf_counter()
+    surface = _rasterise_points(p, grid)
+    stats["n_surface_voxels"] = int(np.count_nonzero(surface))
+    if stats["n_surface_voxels"] == 0:
+        raise InputDataError(source, "no obstacle points lie inside the ESDF grid")
+    stats["rasterise_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    free, seed_source = _flood_free(surface, grid, seeds_m, source, stats)
+    if seed_source == "boundary" and config.closed_free_fraction > 0:
+        _check_not_closed(free, surface, grid, bounds, config, source, stats, "point cloud")
+    stats["flood_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(p - np.asarray(grid.origin_m))  # queries come relative to the origin (float32)
+
+    def query(c):
+        return tree.query(c, k=1, workers=_N_THREADS)[0].astype(np.float32)
+
+    band = config.exact_band_voxels if math.isfinite(config.exact_band_voxels) else POINTS_DEFAULT_BAND_VOXELS
+    esdf_m = _distances(query, _local_grid(grid), surface, lambda g: _rasterise_points(p, g), grid, bounds,
+                        dataclasses.replace(config, exact_band_voxels=band), stats)
+    del surface
+    _apply_sign(esdf_m, free)
+    stats["distance_s"] = time.perf_counter() - t
+    stats["n_free_voxels"] = int(np.count_nonzero(free))
+    stats["total_s"] = time.perf_counter() - t_start
+    return EsdfResult(grid=grid, esdf_m=esdf_m, free=free, seed_source=seed_source, stats=stats)
+
+
+# --------------------------------------------------------------------------------------------
+# Sampling
+
+
+def sample_trilinear(esdf_m: np.ndarray, grid: VoxelGrid, points_m, outside_value: float) -> np.ndarray:
+    """Trilinear interpolation of a grid field at (N, 3) metres -> (N,) float32.
+
+    Defined inside the hull of the voxel centres; points outside it (or not finite) get
+    ``outside_value``. Same values as ``scipy.ndimage.map_coordinates(order=1, mode="constant")``.
+    """
+    field_ = np.ascontiguousarray(esdf_m, dtype=np.float32)
+    if field_.shape != grid.shape:
+        raise ValueError(f"esdf_m has shape {field_.shape}, the grid {grid.shape}")
+    pts = np.asarray(points_m, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points_m must have shape (N, 3), got {pts.shape}")
+    n = len(pts)
+    out = np.empty(n, dtype=np.float32)
+    if n == 0:
+        return out
+    flat = field_.reshape(-1)
+    # Chunks that fit in cache-sized temporaries; two threads because numpy releases the GIL.
+    chunk = 1 << 16
+    starts = range(0, n, chunk)
+
+    def work(s):
+        _trilinear_chunk(flat, grid, pts[s : s + chunk], np.float32(outside_value), out[s : s + chunk])
+
+    if n <= chunk:
+        work(0)
+    else:
+        with ThreadPoolExecutor(max_workers=min(_N_THREADS, os.cpu_count() or 1)) as ex:
+            list(ex.map(work, starts))
+    return out
+
+
+def _trilinear_chunk(flat: np.ndarray, grid: VoxelGrid, pts: np.ndarray, outside: np.float32,
+                     out: np.ndarray) -> None:
+    X, Y, Z = grid.shape
+    u = (pts - np.asarray(grid.origin_m)) * (1.0 / grid.voxel_size_m)
+    upper = np.array([X - 1, Y - 1, Z - 1], dtype=np.float64)
+    # NaN compares False: outside. The tolerance keeps a point computed at the last centre
+    # (off by float rounding) inside.
+    inside = np.all((u >= -_HULL_TOL_VOXELS) & (u <= upper + _HULL_TOL_VOXELS), axis=1)
+    u = np.clip(u, 0, upper)
+    # The lower corner is clipped to the last cell so that a point on the far face interpolates
+    # with weight 1 on the last centre; an axis of one voxel gets weight 0 on its copy.
+    i0 = np.clip(np.floor(np.where(inside[:, None], u, 0.0)), 0, np.maximum(upper - 1, 0)).astype(np.int64)
+    w = (u - i0).astype(np.float32)
+    w = np.where(inside[:, None], w, np.float32(0))
+    dx = Y * Z if X > 1 else 0
+    dy = Z if Y > 1 else 0
+    dz = 1 if Z > 1 else 0
+    base = (i0[:, 0] * Y + i0[:, 1]) * Z + i0[:, 2]
+    wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
+    c00 = flat[base] + wz * (flat[base + dz] - flat[base])
+    b = base + dy
+    c01 = flat[b] + wz * (flat[b + dz] - flat[b])
+    b = base + dx
+    c10 = flat[b] + wz * (flat[b + dz] - flat[b])
+    b = base + dx + dy
+    c11 = flat[b] + wz * (flat[b + dz] - flat[b])
+    c0 = c00 + wy * (c01 - c00)
+    c1 = c10 + wy * (c11 - c10)
+    val = c0 + wx * (c1 - c0)
+    out[:] = np.where(inside, val, outside)

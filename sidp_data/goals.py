@@ -144,27 +144,57 @@ def geodesic_from(traversable: np.ndarray, cell_m: float, origin_xy_m: np.ndarra
     return out
 
 
-def bilinear_reachable(field: np.ndarray, ij: np.ndarray) -> np.ndarray:
-    """Bilinear interpolation of a (X, Y) field at continuous indices (N, 2), using only
-    finite corners (weights renormalised); +inf where no corner is finite or outside."""
-    X, Y = field.shape
-    ij = np.where(np.isfinite(ij), ij, -1.0)  # NaN points land outside: +inf
-    # The last row/column is inside too (a goal on the crop's edge): the cell below it is
-    # the interpolation base there, with weight 1 on the edge.
-    inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] <= X - 1) & (ij[:, 1] <= Y - 1)
-    i0c = np.clip(np.floor(ij[:, 0]).astype(np.int64), 0, max(X - 2, 0))
-    j0c = np.clip(np.floor(ij[:, 1]).astype(np.int64), 0, max(Y - 2, 0))
-    fx = (ij[:, 0] - i0c).astype(np.float32)
-    fy = (ij[:, 1] - j0c).astype(np.float32)
-    acc = np.zeros(len(ij), np.float32)
-    wsum = np.zeros(len(ij), np.float32)
-    for di, dj, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-        v = field[i0c + di, j0c + dj]
-        ok = np.isfinite(v)
-        w = np.where(ok, w, 0.0).astype(np.float32)
-        acc += w * np.where(ok, v, 0.0)
-        wsum += w
-    out = np.where((wsum > 1e-6) & inside, acc / np.maximum(wsum, 1e-6), np.inf).astype(np.float32)
+def fill_unreachable(field: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(X, Y) field with +inf -> (filled float32, reachable bool): unreachable cells take the
+    value of the nearest reachable cell, so plain bilinear interpolation stays finite near
+    island edges; ``reachable`` says where the answer is +inf instead."""
+    from scipy import ndimage
+
+    reach = np.isfinite(field)
+    if reach.all() or not reach.any():
+        return np.where(reach, field, 0.0).astype(np.float32), reach
+    idx = ndimage.distance_transform_edt(~reach, return_distances=False, return_indices=True)
+    return field[idx[0], idx[1]].astype(np.float32), reach
+
+
+def _bilinear_chunk(filled, reach_flat, origin, inv_cell, pts, out):
+    X, Y = filled.shape
+    fi = ((pts[:, 0] - origin[0]) * inv_cell).astype(np.float32)
+    fj = ((pts[:, 1] - origin[1]) * inv_cell).astype(np.float32)
+    inside = (fi >= 0) & (fi <= X - 1) & (fj >= 0) & (fj <= Y - 1)  # False for NaN
+    i0 = np.clip(np.nan_to_num(fi, nan=-1.0).astype(np.int32), 0, max(X - 2, 0))
+    j0 = np.clip(np.nan_to_num(fj, nan=-1.0).astype(np.int32), 0, max(Y - 2, 0))
+    tx = fi - i0
+    ty = fj - j0
+    flat = filled.reshape(-1)
+    k = i0 * Y + j0
+    v00, v01, v10, v11 = flat[k], flat[k + 1], flat[k + Y], flat[k + Y + 1]
+    a = v00 + ty * (v01 - v00)
+    b = v10 + ty * (v11 - v10)
+    val = a + tx * (b - a)
+    near = (np.rint(np.clip(np.nan_to_num(fi), 0, X - 1)).astype(np.int32) * Y
+            + np.rint(np.clip(np.nan_to_num(fj), 0, Y - 1)).astype(np.int32))
+    ok = inside & reach_flat[near]
+    out[:] = np.where(ok, val, np.float32(np.inf))
+
+
+def bilinear_lookup(filled: np.ndarray, reachable: np.ndarray, origin_xy_m, cell_m: float, points_xy_m) -> np.ndarray:
+    """Bilinear lookup at (N, 2) world points of a field prepared by ``fill_unreachable``;
+    +inf where the nearest cell is unreachable, outside the grid, or the point is NaN.
+    Two threads over chunks: numpy releases the GIL in these kernels."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pts = np.asarray(points_xy_m, np.float64).reshape(-1, 2)
+    out = np.empty(len(pts), np.float32)
+    origin = np.asarray(origin_xy_m, np.float64)
+    reach_flat = reachable.reshape(-1)
+    step = 1 << 18
+    chunks = [slice(i, min(i + step, len(pts))) for i in range(0, len(pts), step)]
+    if len(chunks) <= 1:
+        _bilinear_chunk(filled, reach_flat, origin, 1.0 / cell_m, pts, out)
+        return out
+    with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as ex:
+        list(ex.map(lambda c: _bilinear_chunk(filled, reach_flat, origin, 1.0 / cell_m, pts[c], out[c]), chunks))
     return out
 
 
@@ -176,12 +206,13 @@ class GeodesicField:
         self.origin_xy_m = np.asarray(origin_xy_m, np.float64)
         self.cell_m = float(cell_m)
         self.goal_id = goal_id
+        self._filled, self._reach = fill_unreachable(distance_m)
 
     def distance(self, points_xy_m) -> np.ndarray:
         """(N, 2) world x, y (metres) -> (N,) float32 geodesic distance to the goal, bilinear
-        over reachable cells; +inf where unreachable or outside the grid. Never NaN."""
-        p = np.asarray(points_xy_m, np.float64).reshape(-1, 2)
-        return bilinear_reachable(self.distance_m, (p - self.origin_xy_m) / self.cell_m)
+        between cell centres; +inf where the nearest cell is unreachable or the point lies
+        outside the grid. Never NaN."""
+        return bilinear_lookup(self._filled, self._reach, self.origin_xy_m, self.cell_m, points_xy_m)
 
 
 class GeodesicFields:
@@ -192,13 +223,14 @@ class GeodesicFields:
         self.attrs = attrs
         self.origin_xy_m = np.asarray(attrs["origin_xy_m"], np.float64)
         self.cell_m = float(attrs["cell_m"])
-        self._cache: dict[int, np.ndarray] = {}
+        self._cache: dict[int, GeodesicField] = {}
         self._torch = {}
 
     def __len__(self) -> int:
         return int(self._array.shape[0])
 
-    def _decode(self, raw: np.ndarray) -> np.ndarray:
+    @staticmethod
+    def _decode(raw: np.ndarray) -> np.ndarray:
         out = raw.astype(np.float32) / 100.0
         out[raw == GEODESIC_UNREACHABLE] = np.inf
         return out
@@ -207,37 +239,38 @@ class GeodesicFields:
         if not 0 <= goal_id < len(self):
             raise StoreError(None, f"goal {goal_id} out of range: the scene has {len(self)} goals")
         if goal_id not in self._cache:
-            self._cache[goal_id] = self._decode(self._array[goal_id])
-        return GeodesicField(self._cache[goal_id], self.origin_xy_m, self.cell_m, goal_id)
+            self._cache[goal_id] = GeodesicField(self._decode(self._array[goal_id]), self.origin_xy_m, self.cell_m, goal_id)
+        return self._cache[goal_id]
 
     def distance_torch(self, goal_ids, points_xy_m, unreachable_m: float = float("inf")):
-        """Batched: goal_ids (B,) long, points (B, P, 2) world metres -> (B, P) distances.
-        Nearest-corner-free bilinear over reachable cells, as ``GeodesicField.distance``."""
+        """Batched: goal_ids (B,) long, points (B, P, 2) world metres -> (B, P) distances,
+        the same definition as ``GeodesicField.distance`` (``unreachable_m`` where that is inf)."""
         import torch
 
         dev = points_xy_m.device
         if dev not in self._torch:
-            self._torch[dev] = torch.from_numpy(self._decode(self._array[...])).to(dev)
-        F = self._torch[dev]
+            filled, reach = zip(*(fill_unreachable(self._decode(self._array[g])) for g in range(len(self))))
+            self._torch[dev] = (torch.from_numpy(np.stack(filled)).to(dev), torch.from_numpy(np.stack(reach)).to(dev))
+        F, R = self._torch[dev]
         G, X, Y = F.shape
         origin = torch.tensor(self.origin_xy_m, dtype=torch.float32, device=dev)
         ij = (points_xy_m.to(torch.float32) - origin) / self.cell_m
-        inside = (ij[..., 0] >= 0) & (ij[..., 1] >= 0) & (ij[..., 0] <= X - 1) & (ij[..., 1] <= Y - 1)
-        ijs = torch.nan_to_num(ij, nan=-1.0)
-        i0c = torch.floor(ijs[..., 0]).long().clamp(0, X - 2)
-        j0c = torch.floor(ijs[..., 1]).long().clamp(0, Y - 2)
-        fx, fy = ijs[..., 0] - i0c, ijs[..., 1] - j0c
-        g = goal_ids.long().reshape(-1, 1).expand_as(i0c)
-        acc = torch.zeros_like(fx)
-        wsum = torch.zeros_like(fx)
-        for di, dj, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-            v = F[g, i0c + di, j0c + dj]
-            ok = torch.isfinite(v)
-            w = torch.where(ok, w, torch.zeros_like(w))
-            acc = acc + w * torch.where(ok, v, torch.zeros_like(v))
-            wsum = wsum + w
-        out = acc / wsum.clamp(min=1e-6)
-        return torch.where((wsum > 1e-6) & inside, out, torch.full_like(out, unreachable_m))
+        fi, fj = ij[..., 0], ij[..., 1]
+        inside = (fi >= 0) & (fi <= X - 1) & (fj >= 0) & (fj <= Y - 1)
+        fi, fj = torch.nan_to_num(fi, nan=-1.0), torch.nan_to_num(fj, nan=-1.0)
+        i0 = torch.floor(fi).long().clamp(0, X - 2)
+        j0 = torch.floor(fj).long().clamp(0, Y - 2)
+        tx, ty = fi - i0, fj - j0
+        base = goal_ids.long().reshape(-1, *([1] * (fi.dim() - 1))) * (X * Y)
+        flat, rflat = F.reshape(-1), R.reshape(-1)
+        k = base + i0 * Y + j0
+        v00, v01, v10, v11 = flat[k], flat[k + 1], flat[k + Y], flat[k + Y + 1]
+        a = v00 + ty * (v01 - v00)
+        b = v10 + ty * (v11 - v10)
+        val = a + tx * (b - a)
+        near = base + torch.round(fi.clamp(0, X - 1)).long() * Y + torch.round(fj.clamp(0, Y - 1)).long()
+        ok = inside & rflat[near]
+        return torch.where(ok, val, torch.full_like(val, unreachable_m))
 
 
 # -- sampling ---------------------------------------------------------------------------

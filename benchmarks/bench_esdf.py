@@ -19,6 +19,7 @@ Run: ``python benchmarks/bench_esdf.py`` (about a minute on 2 cores).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import resource
 import sys
@@ -77,24 +78,42 @@ def furnished_room(min_faces: int = 100_000, ceiling: bool = True) -> tuple[np.n
 
 
 def best_of(n, fn):
-    times, out = [], None
+    """(best wall time, output of that run) of ``n`` runs: the machine is shared, the minimum is
+    the least disturbed figure."""
+    best, out = math.inf, None
     for _ in range(n):
         t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return min(times), out
+        o = fn()
+        dt = time.perf_counter() - t
+        if dt < best:
+            best, out = dt, o
+    return best, out
 
 
-def peak_memory(fn):
-    """(tracemalloc peak bytes, ru_maxrss increase bytes) of one call of ``fn``."""
+def _memory_child(fn, conn):
+    # ru_maxrss is a high-water mark: a forked child starts at the parent's resident size, so
+    # its increase is this call's peak, with Open3D's own (C++) allocations included.
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     tracemalloc.start()
-    out = fn()
+    fn()
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    del out
-    return peak, (rss1 - rss0) * 1024  # ru_maxrss is in KiB on Linux
+    conn.send((peak, (rss1 - rss0) * 1024))  # ru_maxrss is in KiB on Linux
+    conn.close()
+
+
+def peak_memory(fn):
+    """(tracemalloc peak bytes, ru_maxrss increase bytes) of one call of ``fn``, in a fork."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_memory_child, args=(fn, send))
+    proc.start()
+    out = recv.recv()
+    proc.join()
+    return out
 
 
 def accuracy(esdf_m, d_exact, h):
@@ -112,10 +131,11 @@ def bench_grid(name, v, f, grid, repeat, band_voxels):
     exact_cfg = EsdfConfig(voxel_size_m=h)
     band_cfg = EsdfConfig(voxel_size_m=h, exact_band_voxels=band_voxels)
 
-    # Memory first, while the process high-water mark is still low.
-    tm_peak, rss_inc = peak_memory(lambda: esdf_from_mesh(v, f, exact_cfg, seeds_m=SEED_M, grid=grid))
-    print(f"peak memory (exact mode): tracemalloc {tm_peak / grid.n_voxels:.1f} B/voxel, "
-          f"ru_maxrss increase {max(rss_inc, 0) / grid.n_voxels:.1f} B/voxel (Open3D and the process included)")
+    mem = {}
+    for label, cfg in (("exact", exact_cfg), ("band", band_cfg)):
+        mem[label] = peak_memory(lambda: esdf_from_mesh(v, f, cfg, seeds_m=SEED_M, grid=grid))
+        print(f"peak memory ({label} mode): tracemalloc {mem[label][0] / grid.n_voxels:.1f} B/voxel, "
+              f"ru_maxrss increase {mem[label][1] / grid.n_voxels:.1f} B/voxel (Open3D included)")
 
     t_exact, res = best_of(repeat, lambda: esdf_from_mesh(v, f, exact_cfg, seeds_m=SEED_M, grid=grid))
     t_band, res_band = best_of(repeat, lambda: esdf_from_mesh(v, f, band_cfg, seeds_m=SEED_M, grid=grid))
@@ -135,8 +155,10 @@ def bench_grid(name, v, f, grid, repeat, band_voxels):
           f"[{sb['n_exact_queries'] / grid.n_voxels:.1%} of voxels exact; distance {sb['distance_s']:.3f} s]")
     print(f"Open3D compute_signed_distance: {t_o3d:.3f} s = {grid.n_voxels / t_o3d / 1e6:.1f} M voxels/s")
     print(f"speed ratio vs Open3D signed: exact {t_o3d / t_exact:.2f}x, band {t_o3d / t_band:.2f}x")
-    for label, r in (("exact", res), (f"band {band_voxels:g}", res_band)):
-        mx, p999, p99 = accuracy(r.esdf_m, d_exact, h)
+    acc = {}
+    for label, r in (("exact", res), ("band", res_band)):
+        acc[label] = accuracy(r.esdf_m, d_exact, h)
+        mx, p999, p99 = acc[label]
         print(f"accuracy {label}: | |esdf| - exact | at d >= h: max {mx:.3f}, p99.9 {p999:.3f}, p99 {p99:.3f} voxels")
     # Outside the closed room is unreachable from the seed (occupied here, "outside" for ray
     # parity): compare signs in the room's air only.
@@ -152,6 +174,14 @@ def bench_grid(name, v, f, grid, repeat, band_voxels):
           f"({wrong / far.sum():.2%})")
     print(f"free voxels {st['n_free_voxels']:,}, surface voxels {st['n_surface_voxels']:,}, "
           f"samples {st['n_surface_samples']:,}, sign-refined {st['sign_refine_flipped']:,}")
+    print("targets: >= 10 M voxels/s, >= 5x Open3D signed, <= 40 B/voxel, max error <= 0.5 voxel at d >= h")
+    for label, t_run in (("exact", t_exact), ("band", t_band)):
+        rate = grid.n_voxels / t_run / 1e6
+        print(f"  {label:5s}: {rate:5.1f} M voxels/s [{'met' if rate >= 10 else 'MISSED'}], "
+              f"{t_o3d / t_run:4.2f}x [{'met' if t_o3d / t_run >= 5 else 'MISSED'}], "
+              f"{mem[label][0] / grid.n_voxels:4.1f} B/voxel tracemalloc "
+              f"[{'met' if mem[label][0] / grid.n_voxels <= 40 else 'MISSED'}], "
+              f"max error {acc[label][0]:.3f} voxel [{'met' if acc[label][0] <= 0.5 else 'MISSED'}]")
     return res
 
 
@@ -178,6 +208,9 @@ def main(argv=None):
     t = time.perf_counter()
     v, f = furnished_room(args.min_faces)
     print(f"scene: {len(v):,} vertices, {len(f):,} faces, built in {time.perf_counter() - t:.1f} s")
+    # Warm-up: library loading and Open3D's first-use costs stay out of the timings.
+    wv, wf = furnished_room(0, ceiling=False)
+    esdf_from_mesh(wv, wf, EsdfConfig(voxel_size_m=0.2))
     h = 0.05
     bounds = np.stack([v.min(0), v.max(0)])
     inside = VoxelGrid((h / 2, h / 2, h / 2), h, (200, 200, 60))  # the room's air, 2.4 M voxels

@@ -23,15 +23,18 @@ Method (``esdf_from_mesh``), chosen by measurement (``benchmarks/bench_esdf.py``
    sign is right at voxel centres, not only one voxel away from the surface. Everything not
    reached counts as occupied.
 3. **Distances.** By default the unsigned distance at every voxel centre is exact
-   (Open3D ``RaycastingScene.compute_distance``). Grid transforms were measured and do not
-   meet the half-voxel contract far from the surface: the distance to the nearest surface
-   voxel (``edt``) is off by up to about 0.8 voxel at any distance (its error is set by
-   where the surface cuts the voxels it marks, and that offset does not fade with distance;
-   convex corners are the worst), and a feature transform with closest points still left
-   0.6-0.9 voxel errors at the selection boundaries. With a finite
-   ``EsdfConfig.exact_band_voxels`` the exact distance is only computed within that band and
-   the ``edt`` distance to the surface voxels is used beyond (error bounded by
-   ``EDT_FAR_FIELD_ERROR_BOUND_VOXELS``; see the benchmark for measured figures).
+   (Open3D ``RaycastingScene.compute_distance``, queried relative to the grid origin so that
+   float32 keeps its precision); the sign comes from step 2. Grid transforms were measured and
+   miss the half-voxel contract away from the surface: the ``edt`` distance to the surface
+   voxels is off by up to 0.78 voxel on the benchmark room (its error is where the surface
+   cuts the voxels it marks, an offset that does not fade with distance; convex corners are
+   the worst), occupancy + ``edt`` with a half-voxel offset by up to 1.2 voxels, and a scipy
+   feature transform with exact closest points (plus neighbour and projection candidates)
+   by 0.5-0.85 voxel, at about the cost of the exact queries. With a finite
+   ``EsdfConfig.exact_band_voxels`` the exact distance is computed only within that many
+   voxels of the surface voxels and the ``edt`` distance is used beyond: 2-4x faster,
+   error bounded by ``EDT_FAR_FIELD_ERROR_BOUND_VOXELS`` (1.32 voxel, 0.78 measured).
+   ``benchmarks/bench_esdf.py`` prints the figures of both modes.
 """
 
 from __future__ import annotations
@@ -209,7 +212,8 @@ class EsdfConfig:
             raise bad("voxel_size_m", "a finite number > 0")
         if not _is_real(self.margin_m) or not (math.isfinite(self.margin_m) and self.margin_m >= 0):
             raise bad("margin_m", "a finite number >= 0")
-        if isinstance(self.max_voxels, bool) or not isinstance(self.max_voxels, (int, np.integer)) or self.max_voxels < 1:
+        is_int = isinstance(self.max_voxels, (int, np.integer)) and not isinstance(self.max_voxels, bool)
+        if not is_int or self.max_voxels < 1:
             raise bad("max_voxels", "an integer >= 1")
         if not _is_real(self.exact_band_voxels) or math.isnan(self.exact_band_voxels) or self.exact_band_voxels < 0:
             raise bad("exact_band_voxels", "a number >= 0 (inf = exact everywhere)")

@@ -37,9 +37,11 @@ FLOAT32_SLACK_M = 1e-4
 # Ray tests at voxel centres decide the sign to float32 precision; closer than this to the
 # surface a centre may count on either side.
 SIGN_EXCLUSION_M = 1e-4
-# Points sampled 0.01 m apart on a surface stand in for it within 0.01 m; the brief asks the
-# point ESDF to match the mesh ESDF "within about a voxel".
-POINTS_VS_MESH_TOL_M = 1.0 * H
+# The brief asks the point ESDF to match the mesh ESDF "within about a voxel": beyond its exact
+# band it is off by up to sqrt(3)/2 voxel (distance to the points' voxel centres), and the
+# points (a sample within 0.01 m of every surface point) stand in for the surface within 0.01 m.
+POINT_COVER_M = 0.01
+POINTS_VS_MESH_TOL_M = math.sqrt(3) / 2 * H + POINT_COVER_M
 # |grad ESDF| = 1 away from surfaces and medial axes; the median must be within 5 %.
 GRAD_MEDIAN_TOL = 0.05
 # The brief's memory budget, measured with tracemalloc on a 2.4 M-voxel grid.
@@ -392,6 +394,7 @@ def test_points_from_a_box_surface_match_the_mesh():
     extents = (1.0, 0.7, 0.5)
     T = translation_matrix((0.02, 0.01, -0.03)) @ rotation_matrix(0.3, (0, 0, 1))
     v, f = mesh_arrays(trimesh.creation.box(extents, T))
+    # Row layout with cover sqrt(0.007^2 + 0.007^2) < POINT_COVER_M.
     pts = np.concatenate(list(surface_samples(v, f, row_spacing=0.007, along_spacing=0.014)))
     res_m = esdf_from_mesh(v, f, CFG)
     res_p = esdf_from_points(pts, CFG, grid=res_m.grid, source="pointcloud.ply")
@@ -442,8 +445,9 @@ def test_surface_samples_cover_every_triangle_point():
     tree = cKDTree(samples)
     w = r.dirichlet((1, 1, 1), size=(len(tri), 4000))
     probe = np.einsum("tnk,tkd->tnd", w, tri).reshape(-1, 3)
-    edges = np.concatenate([tri[:, i, None] + r.uniform(0, 1, (len(tri), 500, 1)) * (tri[:, (i + 1) % 3] - tri[:, i])[:, None]
-                            for i in range(3)], axis=1).reshape(-1, 3)
+    along = r.uniform(0, 1, (len(tri), 500, 1))
+    edges = np.concatenate([tri[:, i, None] + along * (tri[:, (i + 1) % 3] - tri[:, i])[:, None] for i in range(3)],
+                           axis=1).reshape(-1, 3)
     dist, _ = tree.query(np.concatenate([probe, edges]))
     assert dist.max() <= SAMPLE_COVER_RADIUS_VOXELS + 1e-4
 

@@ -128,16 +128,19 @@ def bench_grid(name, v, f, grid, repeat, band_voxels):
 
     h = grid.voxel_size_m
     print(f"\n== {name}: grid {grid.shape} = {grid.n_voxels / 1e6:.2f} M voxels at {h} m, {len(f):,} faces")
-    exact_cfg = EsdfConfig(voxel_size_m=h)
+    exact_cfg = EsdfConfig(voxel_size_m=h, distance_method="exact")
+    cert_cfg = EsdfConfig(voxel_size_m=h)  # the default: certified within h/2
     band_cfg = EsdfConfig(voxel_size_m=h, exact_band_voxels=band_voxels)
+    modes = (("exact", exact_cfg), ("certified", cert_cfg), ("band", band_cfg))
 
     mem = {}
-    for label, cfg in (("exact", exact_cfg), ("band", band_cfg)):
+    for label, cfg in modes:
         mem[label] = peak_memory(lambda: esdf_from_mesh(v, f, cfg, seeds_m=SEED_M, grid=grid))
         print(f"peak memory ({label} mode): tracemalloc {mem[label][0] / grid.n_voxels:.1f} B/voxel, "
               f"ru_maxrss increase {mem[label][1] / grid.n_voxels:.1f} B/voxel (Open3D included)")
 
     t_exact, res = best_of(repeat, lambda: esdf_from_mesh(v, f, exact_cfg, seeds_m=SEED_M, grid=grid))
+    t_cert, res_cert = best_of(repeat, lambda: esdf_from_mesh(v, f, cert_cfg, seeds_m=SEED_M, grid=grid))
     t_band, res_band = best_of(repeat, lambda: esdf_from_mesh(v, f, band_cfg, seeds_m=SEED_M, grid=grid))
 
     scene = o3d.t.geometry.RaycastingScene()
@@ -147,16 +150,21 @@ def bench_grid(name, v, f, grid, repeat, band_voxels):
     d_exact = scene.compute_distance(centres).numpy().reshape(grid.shape)
 
     st = res.stats
-    print(f"esdf_from_mesh exact (default): {t_exact:.3f} s = {grid.n_voxels / t_exact / 1e6:.1f} M voxels/s "
+    sc = res_cert.stats
+    print(f"esdf_from_mesh certified (default): {t_cert:.3f} s = {grid.n_voxels / t_cert / 1e6:.1f} M voxels/s "
+          f"[{sc['n_node_queries'] / grid.n_voxels:.1%} lattice nodes + {sc['n_exact_queries'] / grid.n_voxels:.1%} "
+          f"voxels exact; distance {sc['distance_s']:.3f} s]")
+    print(f"esdf_from_mesh exact: {t_exact:.3f} s = {grid.n_voxels / t_exact / 1e6:.1f} M voxels/s "
           f"[rasterise {st['rasterise_s']:.3f}, flood {st['flood_s']:.3f}, sign refine {st['sign_refine_s']:.3f}, "
           f"distance {st['distance_s']:.3f} s]")
     sb = res_band.stats
     print(f"esdf_from_mesh band {band_voxels:g} voxels: {t_band:.3f} s = {grid.n_voxels / t_band / 1e6:.1f} M voxels/s "
           f"[{sb['n_exact_queries'] / grid.n_voxels:.1%} of voxels exact; distance {sb['distance_s']:.3f} s]")
     print(f"Open3D compute_signed_distance: {t_o3d:.3f} s = {grid.n_voxels / t_o3d / 1e6:.1f} M voxels/s")
-    print(f"speed ratio vs Open3D signed: exact {t_o3d / t_exact:.2f}x, band {t_o3d / t_band:.2f}x")
+    print(f"speed ratio vs Open3D signed: exact {t_o3d / t_exact:.2f}x, certified {t_o3d / t_cert:.2f}x, "
+          f"band {t_o3d / t_band:.2f}x")
     acc = {}
-    for label, r in (("exact", res), ("band", res_band)):
+    for label, r in (("exact", res), ("certified", res_cert), ("band", res_band)):
         acc[label] = accuracy(r.esdf_m, d_exact, h)
         mx, p999, p99 = acc[label]
         print(f"accuracy {label}: | |esdf| - exact | at d >= h: max {mx:.3f}, p99.9 {p999:.3f}, p99 {p99:.3f} voxels")
@@ -175,14 +183,14 @@ def bench_grid(name, v, f, grid, repeat, band_voxels):
     print(f"free voxels {st['n_free_voxels']:,}, surface voxels {st['n_surface_voxels']:,}, "
           f"samples {st['n_surface_samples']:,}, sign-refined {st['sign_refine_flipped']:,}")
     print("targets: >= 10 M voxels/s, >= 5x Open3D signed, <= 40 B/voxel, max error <= 0.5 voxel at d >= h")
-    for label, t_run in (("exact", t_exact), ("band", t_band)):
+    for label, t_run in (("exact", t_exact), ("certified", t_cert), ("band", t_band)):
         rate = grid.n_voxels / t_run / 1e6
-        print(f"  {label:5s}: {rate:5.1f} M voxels/s [{'met' if rate >= 10 else 'MISSED'}], "
+        print(f"  {label:9s}: {rate:5.1f} M voxels/s [{'met' if rate >= 10 else 'MISSED'}], "
               f"{t_o3d / t_run:4.2f}x [{'met' if t_o3d / t_run >= 5 else 'MISSED'}], "
               f"{mem[label][0] / grid.n_voxels:4.1f} B/voxel tracemalloc "
               f"[{'met' if mem[label][0] / grid.n_voxels <= 40 else 'MISSED'}], "
               f"max error {acc[label][0]:.3f} voxel [{'met' if acc[label][0] <= 0.5 else 'MISSED'}]")
-    return res
+    return res_cert
 
 
 def bench_trilinear(res, sizes):

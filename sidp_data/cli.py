@@ -85,6 +85,7 @@ def import_episodes_cmd(
     extrinsic_axes: str = typer.Option("opengl", help="Camera axes of observation.camera_extrinsic: opengl or opencv."),
     mesh_root: Optional[Path] = typer.Option(None, help="Folder of scene meshes (<scene>/*.obj|glb|usd...); default SOURCE/meshes if present."),
     image_side: int = typer.Option(224, help="Letterbox RGB and depth to this square (NavDP: 224); 0 keeps the native size."),
+    scene: Optional[list[str]] = typer.Option(None, help="Only this scene id (<group>__<scene>), repeatable."),
     overwrite: bool = typer.Option(False, help="Replace an existing store."),
 ):
     """Read episodes and write reusable start observations (RGB memory, depth, K, poses, expert path) to a new store."""
@@ -94,7 +95,7 @@ def import_episodes_cmd(
                        extrinsic_axes=extrinsic_axes, mesh_root=str(mesh_root) if mesh_root else None,
                        image_side_px=image_side)
     with console.status("importing") as status:
-        rep = import_episodes(source_dir, store, cfg, overwrite=overwrite,
+        rep = import_episodes(source_dir, store, cfg, overwrite=overwrite, scenes=scene,
                               progress=lambda s, e, n: status.update(f"importing {s} episode {e} ({n} frames)"))
     for w in rep.warnings:
         console.print(f"[yellow]warning:[/yellow] {w}", highlight=False, soft_wrap=True)
@@ -252,19 +253,29 @@ def demo(
     out_dir: Path = typer.Argument(Path("demo_out"), help="Working folder for the sample data, the store and pictures."),
     seed: int = typer.Option(0, help="Seed of the sample data."),
 ):
-    """The README's main job on generated sample data: synthesise, import, show the store, write pictures."""
+    """The data half of the README's main job: synthesise, import, build ESDF and nav maps, sample goals, write pictures."""
+    from sidp_data.goals import GoalConfig, sample_goals
     from sidp_data.ingest import ImportConfig, import_episodes
+    from sidp_data.maps import MapsConfig, build_esdf
     from sidp_data.preview import write_previews
     from sidp_data.store import Store
     from sidp_data.synth import SynthConfig, synthesize
 
-    sample, store = out_dir / "sample", out_dir / "store"
+    sample, store, pics = out_dir / "sample", out_dir / "store", out_dir / "previews"
     with console.status("synthesising sample data"):
         synthesize(sample, SynthConfig(scenes=2, episodes_per_scene=3, seed=seed))
     rep = import_episodes(sample, store, ImportConfig(start_every=8), overwrite=True)
     out.print(f"imported {rep.frames} frames at {rep.frames_per_s:.0f} frames/s")
+    with console.status("building ESDF and navigation maps"):
+        maps = build_esdf(store, MapsConfig(voxel_size_m=0.05), preview=pics / "esdf.png")
+    for sid, st in maps.stats.items():
+        out.print(f"ESDF {sid}: {st.get('n_voxels', 0):,} voxels in {st['seconds']:.1f} s, {st['traversable_cells']} traversable cells")
+    with console.status("sampling goals"):
+        goals = sample_goals(store, GoalConfig(goals_per_start=8, agnostic_per_start=2, seed=seed), preview_dir=pics)
+    for w in goals.warnings:
+        console.print(f"[yellow]warning:[/yellow] {w}", highlight=False, soft_wrap=True)
     _print_store(store)
-    for p in write_previews(Store.open(store), out_dir / "previews"):
+    for p in [*write_previews(Store.open(store), pics), *maps.previews, *goals.previews]:
         out.print(f"wrote {p}")
 
 

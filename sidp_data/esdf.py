@@ -22,19 +22,26 @@ Method (``esdf_from_mesh``), chosen by measurement (``benchmarks/bench_esdf.py``
    seeds' side (a segment to a free neighbour that crosses no triangle) are free too, so the
    sign is right at voxel centres, not only one voxel away from the surface. Everything not
    reached counts as occupied.
-3. **Distances.** By default the unsigned distance at every voxel centre is exact
-   (Open3D ``RaycastingScene.compute_distance``, queried relative to the grid origin so that
-   float32 keeps its precision); the sign comes from step 2. Grid transforms were measured and
-   miss the half-voxel contract away from the surface: the ``edt`` distance to the surface
-   voxels is off by up to 0.78 voxel on the benchmark room (its error is where the surface
-   cuts the voxels it marks, an offset that does not fade with distance; convex corners are
-   the worst), occupancy + ``edt`` with a half-voxel offset by up to 1.2 voxels, and a scipy
-   feature transform with exact closest points (plus neighbour and projection candidates)
-   by 0.5-0.85 voxel, at about the cost of the exact queries. With a finite
-   ``EsdfConfig.exact_band_voxels`` the exact distance is computed only within that many
-   voxels of the surface voxels and the ``edt`` distance is used beyond: 2-4x faster,
-   error bounded by ``EDT_FAR_FIELD_ERROR_BOUND_VOXELS`` (1.32 voxel, 0.78 measured).
-   ``benchmarks/bench_esdf.py`` prints the figures of both modes.
+3. **Distances.** By default (``EsdfConfig.distance_method="certified"``) every voxel gets a
+   value proven within h/2 of the exact unsigned distance, by bounds from exact closest points
+   (Open3D ``compute_closest_points``, relative to the grid origin for float32 precision) at
+   the nodes of a 4-voxel lattice, then of a 2-voxel lattice in the blocks still open: for x in
+   a block with corners c, trilinear weights w_c, node distances d_c and closest points q_c,
+   U = min_c |x - q_c| >= d (the q_c lie on the surface) and L^2 = sum_c w_c d_c^2 -
+   sum_c w_c |x - c|^2 <= d^2 (d^2 = |x|^2 - f with f(x) = max_q 2 x.q - |q|^2 convex: Jensen).
+   Where U - L <= h the midpoint is written; the other voxels (near the surface, ~7 % of the
+   benchmark room) get exact queries. Measured on the benchmark room (2.4 M voxels, 109k faces,
+   2 noisy cores): max error 0.500 voxel, p99 0.41 at d >= h; 3.9x Open3D
+   ``compute_signed_distance`` (about 2.3-3 M voxels/s, 18 B/voxel tracemalloc); the issue's
+   10 M voxels/s and 5x are NOT met (rasterise + BVH + sign refine alone take ~0.2 s).
+   ``distance_method="exact"`` queries every voxel centre (~1x Open3D). Grid transforms
+   were measured and miss the half-voxel contract away from the surface: the ``edt`` distance
+   to the surface voxels is off by up to 0.78 voxel on the benchmark room (convex corners are
+   the worst), a scipy feature transform with exact closest points by 0.5-0.85 voxel. With a
+   finite ``EsdfConfig.exact_band_voxels`` the exact distance is computed only within that
+   many voxels of the surface voxels and the ``edt`` distance is used beyond: faster, error
+   bounded by ``EDT_FAR_FIELD_ERROR_BOUND_VOXELS`` (1.32 voxel, 0.78 measured).
+   ``benchmarks/bench_esdf.py`` prints the figures of all three modes.
 """
 
 from __future__ import annotations
@@ -106,6 +113,10 @@ _RAY_OVERSHOOT = 1e-3
 _CLOSED_HIDDEN_DEPTH_VOXELS = 2.5
 # ... and a closed building hides far more than this share of its surface voxels.
 _CLOSED_HIDDEN_SURFACE_FRACTION = 0.01
+# Certified mode: node lattices (voxels between exact queries), coarse to fine.
+_CERT_LEVELS = (4, 2)
+# Margin for float32 rounding of the bounds (closest points at metre scale: ~1e-6 m).
+_CERT_SLACK_M = 1e-5
 
 
 @dataclass(frozen=True)
@@ -198,8 +209,13 @@ class EsdfConfig:
     """Refuse grids larger than this (memory: about 10 bytes per voxel at peak)."""
     exact_band_voxels: float = math.inf
     """Exact distances at voxels within this many voxels of the surface, the edt estimate beyond
-    (error <= EDT_FAR_FIELD_ERROR_BOUND_VOXELS). inf (default): exact everywhere, which is what
-    the half-voxel accuracy contract needs."""
+    (error <= EDT_FAR_FIELD_ERROR_BOUND_VOXELS). inf (default): ``distance_method`` everywhere,
+    which meets the half-voxel accuracy contract."""
+    distance_method: str = "certified"
+    """Meshes, with ``exact_band_voxels`` inf: "certified" (default) writes the midpoint of
+    proven lower and upper bounds wherever they are within a voxel of each other (so within
+    h/2 of the exact distance) and queries the exact distance elsewhere; "exact" queries the
+    exact distance at every voxel centre (about 4x slower)."""
     closed_free_fraction: float = 0.01
     """Without seeds, a mesh whose boundary-reached free space covers less than this share of
     its bounding box (and hides part of its surface) looks closed: ask for a seed. 0 disables."""
@@ -217,6 +233,8 @@ class EsdfConfig:
             raise bad("max_voxels", "an integer >= 1")
         if not _is_real(self.exact_band_voxels) or math.isnan(self.exact_band_voxels) or self.exact_band_voxels < 0:
             raise bad("exact_band_voxels", "a number >= 0 (inf = exact everywhere)")
+        if self.distance_method not in ("certified", "exact"):
+            raise bad("distance_method", '"certified" or "exact"')
         if not _is_real(self.closed_free_fraction) or not (0 <= self.closed_free_fraction < 1):
             raise bad("closed_free_fraction", "a number in [0, 1)")
 
@@ -542,6 +560,122 @@ def _exact_distance_all(unsigned_query, grid: VoxelGrid) -> tuple[np.ndarray, in
     return out, grid.n_voxels
 
 
+def _certified_level(closest, shape: tuple, h: float, s: int, out: np.ndarray, need: np.ndarray | None,
+                     stats: dict) -> None:
+    """Fill the NaN voxels of ``out`` whose distance two bounds pin to within h/2.
+
+    Exact closest points ``q_c`` are queried at the nodes of a lattice of spacing ``s`` voxels
+    (``need``: per-block mask of the blocks worth querying, None = all). For a voxel x in a
+    block with corners c (trilinear weights w_c):
+
+    * upper bound U = min_c |x - q_c| (every q_c lies on the surface);
+    * lower bound L = sqrt(sum_c w_c d_c^2 - sum_c w_c |x - c|^2): d^2(x) = |x|^2 - f(x) with
+      f(x) = max_q (2 x.q - |q|^2) convex, so by Jensen sum_c w_c f(c) >= f(x), and
+      sum_c w_c |c|^2 - |x|^2 = sum_c w_c |x - c|^2 =: E(x).
+
+    Where U - L <= h the midpoint is within h/2 of the exact distance, and is written to ``out``.
+    """
+    X, Y, Z = shape
+    nb = [-(-n // s) for n in shape]  # blocks cover voxels [0, nb * s)
+    nn = [b + 1 for b in nb]
+    if need is None:
+        node_need = np.ones(nn, dtype=bool)
+    else:
+        node_need = np.zeros(nn, dtype=bool)
+        for cx in (0, 1):
+            for cy in (0, 1):
+                for cz in (0, 1):
+                    node_need[cx : cx + nb[0], cy : cy + nb[1], cz : cz + nb[2]] |= need
+    ijk = np.argwhere(node_need)
+    stats["n_node_queries"] = stats.get("n_node_queries", 0) + len(ijk)
+    if len(ijk) == 0:
+        return
+    # Node offsets from the block origin, relative coordinates (float32 precision near the origin).
+    q = np.full(nn + [3], np.float32(1e18), dtype=np.float32)
+    d2 = np.zeros(nn, dtype=np.float32)
+    pts = (ijk * (s * h)).astype(np.float32)
+    qq = closest(pts)
+    rel = qq - pts
+    q[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = rel  # q_c - c
+    d2[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = np.einsum("ij,ij->i", rel, rel)
+    t = (np.arange(s) / s).astype(np.float32)
+    off = (np.arange(s) * h).astype(np.float32)  # voxel offset from its block origin, metres
+    et = ((s * h) ** 2 * t * (1 - t)).astype(np.float32)
+    e_blk = et[:, None, None] + et[None, :, None] + et[None, None, :]  # (s, s, s)
+    nby, nbz = nb[1], nb[2]
+    step = max(1, _BATCH_POINTS // (s * s * s * nby * nbz))
+    slack = np.float32(_CERT_SLACK_M)
+    for b0 in range(0, nb[0], step):
+        b1 = min(nb[0], b0 + step)
+        x0, x1 = b0 * s, min(X, b1 * s)
+        cur = out[x0:x1]
+        if not np.isnan(cur).any():
+            continue
+        u2 = None
+        for cx in (0, 1):
+            for cy in (0, 1):
+                for cz in (0, 1):
+                    # q_c relative to the block origin: (q_c - c) + corner offset.
+                    r = q[b0 + cx : b1 + cx, cy : cy + nby, cz : cz + nbz]  # (nbx, nby, nbz, 3)
+                    a = (off[None, :, None, None] - (r[:, None, :, :, 0] + cx * s * h)) ** 2  # (nbx, s, nby, nbz)
+                    b = (off[None, :, None, None] - (r[:, None, :, :, 1] + cy * s * h)) ** 2
+                    c = (off[None, :, None, None] - (r[:, None, :, :, 2] + cz * s * h)) ** 2
+                    val = a[:, :, :, None, :, None] + b.transpose(0, 2, 1, 3)[:, None, :, :, :, None]
+                    val = val + c.transpose(0, 2, 3, 1)[:, None, :, None, :, :]
+                    u2 = val if u2 is None else np.minimum(u2, val, out=u2)
+        dd = d2[b0 : b1 + 1]  # (nbx + 1, nby + 1, nbz + 1)
+        az = dd[:, :, :-1, None] * (1 - t) + dd[:, :, 1:, None] * t  # (nbx+1, nby+1, nbz, s)
+        ay = az[:, :-1, None] * (1 - t)[None, None, :, None, None] + az[:, 1:, None] * t[None, None, :, None, None]
+        lo2 = ay[:-1, None] * (1 - t)[None, :, None, None, None, None]
+        lo2 += ay[1:, None] * t[None, :, None, None, None, None]  # (nbx, s, nby, s, nbz, s)
+        lo2 -= e_blk[None, :, None, :, None, :]
+        np.maximum(lo2, 0, out=lo2)
+        lo = np.sqrt(lo2, out=lo2)
+        up = np.sqrt(u2, out=u2)
+        ok = (up - lo) <= np.float32(h) - slack
+        mid = lo
+        mid += up
+        mid *= np.float32(0.5)
+        n_bx = b1 - b0
+        mid = mid.reshape(n_bx * s, nby * s, nbz * s)[: x1 - x0, :Y, :Z]
+        ok = ok.reshape(n_bx * s, nby * s, nbz * s)[: x1 - x0, :Y, :Z]
+        fill = ok & np.isnan(cur)
+        cur[fill] = mid[fill]
+
+
+def _certified_distance(closest, unsigned_query, grid: VoxelGrid, stats: dict) -> np.ndarray:
+    """(X, Y, Z) float32 unsigned distances within h/2 of exact (see ``_certified_level``):
+    bounds from a 4-voxel node lattice, then a 2-voxel one in the blocks still open, then
+    exact queries at the voxels left (near the surface)."""
+    h = grid.voxel_size_m
+    out = np.full(grid.shape, np.nan, dtype=np.float32)
+    stats["n_node_queries"] = 0
+    need = None
+    for s in _CERT_LEVELS:
+        _certified_level(closest, grid.shape, h, s, out, need, stats)
+        open_ = np.isnan(out)
+        # Blocks of the next (finer) level that still hold an open voxel.
+        if s != _CERT_LEVELS[-1]:
+            s2 = _CERT_LEVELS[_CERT_LEVELS.index(s) + 1]
+            nb = [-(-n // s2) for n in grid.shape]
+            pad = [(0, b * s2 - n) for b, n in zip(nb, grid.shape)]
+            o = np.pad(open_, pad)
+            need = o.reshape(nb[0], s2, nb[1], s2, nb[2], s2).any(axis=(1, 3, 5))
+    X, Y, Z = grid.shape
+    n = 0
+    step = max(1, _BATCH_POINTS // (Y * Z))
+    for x0 in range(0, X, step):
+        x1 = min(X, x0 + step)
+        slab = out[x0:x1]
+        ijk = np.argwhere(np.isnan(slab))
+        if len(ijk) == 0:
+            continue
+        slab[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = unsigned_query(grid.centers_of(ijk + [x0, 0, 0]))
+        n += len(ijk)
+    stats["n_exact_queries"] = n
+    return out
+
+
 def _band_distance(unsigned_query, grid: VoxelGrid, far_surface: np.ndarray, crop: tuple,
                    band_voxels: float) -> tuple[np.ndarray, int]:
     """(X, Y, Z) float32: edt distance to the surface voxels, exact within ``band_voxels`` of them.
@@ -603,7 +737,7 @@ def _local_grid(grid: VoxelGrid) -> VoxelGrid:
 
 
 def _distances(query, local: VoxelGrid, surface: np.ndarray, rasterise, grid: VoxelGrid, bounds_m: np.ndarray,
-               config: EsdfConfig, stats: dict) -> np.ndarray:
+               config: EsdfConfig, stats: dict, closest=None) -> np.ndarray:
     """(X, Y, Z) float32 unsigned distances, exact or banded as ``config`` says.
 
     ``query`` takes centres of ``local`` (relative to the origin); ``rasterise`` and
@@ -616,6 +750,10 @@ def _distances(query, local: VoxelGrid, surface: np.ndarray, rasterise, grid: Vo
             stats["distance_mode"] = f"exact within {config.exact_band_voxels:g} voxels, edt beyond"
             return out
         stats["distance_mode_note"] = "band mode needs a padded grid over max_voxels: exact everywhere"
+    elif closest is not None and config.distance_method == "certified":
+        out = _certified_distance(closest, query, local, stats)
+        stats["distance_mode"] = "certified (within h/2 of exact)"
+        return out
     out, stats["n_exact_queries"] = _exact_distance_all(query, local)
     stats["distance_mode"] = "exact"
     return out
@@ -680,7 +818,11 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
     def query(c):
         return scene.compute_distance(o3d.core.Tensor(c)).numpy()
 
-    esdf_m = _distances(query, local, surface, lambda g: _rasterise_mesh(v, f, g)[0], grid, bounds, config, stats)
+    def closest(c):
+        return scene.compute_closest_points(o3d.core.Tensor(c))["points"].numpy()
+
+    esdf_m = _distances(query, local, surface, lambda g: _rasterise_mesh(v, f, g)[0], grid, bounds, config, stats,
+                        closest=closest)
     del surface
     _apply_sign(esdf_m, free)
     stats["distance_s"] = time.perf_counter() - t

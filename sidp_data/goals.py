@@ -145,19 +145,14 @@ def geodesic_from(traversable: np.ndarray, cell_m: float, origin_xy_m: np.ndarra
 
 
 def fill_unreachable(field: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(X, Y) field with +inf -> (filled float32, reachable bool): unreachable cells take the
-    value of the nearest reachable cell, so plain bilinear interpolation stays finite near
-    island edges; ``reachable`` says where the answer is +inf instead."""
-    from scipy import ndimage
-
+    """(X, Y) field with +inf -> (field with 0 where unreachable, float32 reachability 0/1):
+    the two planes ``bilinear_lookup`` blends, so the answer near an island's edge is the
+    bilinear blend of the reachable corners only (weights renormalised)."""
     reach = np.isfinite(field)
-    if reach.all() or not reach.any():
-        return np.where(reach, field, 0.0).astype(np.float32), reach
-    idx = ndimage.distance_transform_edt(~reach, return_distances=False, return_indices=True)
-    return field[idx[0], idx[1]].astype(np.float32), reach
+    return np.where(reach, field, 0.0).astype(np.float32), reach.astype(np.float32)
 
 
-def _bilinear_chunk(filled, reach_flat, origin, inv_cell, pts, out):
+def _bilinear_chunk(filled, reach, origin, inv_cell, pts, out):
     X, Y = filled.shape
     fi = ((pts[:, 0] - origin[0]) * inv_cell).astype(np.float32)
     fj = ((pts[:, 1] - origin[1]) * inv_cell).astype(np.float32)
@@ -166,35 +161,37 @@ def _bilinear_chunk(filled, reach_flat, origin, inv_cell, pts, out):
     j0 = np.clip(np.nan_to_num(fj, nan=-1.0).astype(np.int32), 0, max(Y - 2, 0))
     tx = fi - i0
     ty = fj - j0
-    flat = filled.reshape(-1)
     k = i0 * Y + j0
-    v00, v01, v10, v11 = flat[k], flat[k + 1], flat[k + Y], flat[k + Y + 1]
-    a = v00 + ty * (v01 - v00)
-    b = v10 + ty * (v11 - v10)
-    val = a + tx * (b - a)
-    near = (np.rint(np.clip(np.nan_to_num(fi), 0, X - 1)).astype(np.int32) * Y
-            + np.rint(np.clip(np.nan_to_num(fj), 0, Y - 1)).astype(np.int32))
-    ok = inside & reach_flat[near]
-    out[:] = np.where(ok, val, np.float32(np.inf))
+
+    def blend(flat):
+        v00, v01, v10, v11 = flat[k], flat[k + 1], flat[k + Y], flat[k + Y + 1]
+        a = v00 + ty * (v01 - v00)
+        b = v10 + ty * (v11 - v10)
+        return a + tx * (b - a)
+
+    num = blend(filled.reshape(-1))
+    den = blend(reach.reshape(-1))
+    ok = inside & (den > 1e-6)
+    out[:] = np.where(ok, num / np.maximum(den, np.float32(1e-6)), np.float32(np.inf))
 
 
 def bilinear_lookup(filled: np.ndarray, reachable: np.ndarray, origin_xy_m, cell_m: float, points_xy_m) -> np.ndarray:
-    """Bilinear lookup at (N, 2) world points of a field prepared by ``fill_unreachable``;
-    +inf where the nearest cell is unreachable, outside the grid, or the point is NaN.
-    Two threads over chunks: numpy releases the GIL in these kernels."""
+    """Bilinear lookup at (N, 2) world points over reachable cells only (weights
+    renormalised), from the planes of ``fill_unreachable``; +inf where no surrounding cell
+    is reachable, outside the grid, or the point is NaN. Two threads over chunks: numpy
+    releases the GIL in these kernels."""
     from concurrent.futures import ThreadPoolExecutor
 
     pts = np.asarray(points_xy_m, np.float64).reshape(-1, 2)
     out = np.empty(len(pts), np.float32)
     origin = np.asarray(origin_xy_m, np.float64)
-    reach_flat = reachable.reshape(-1)
     step = 1 << 18
     chunks = [slice(i, min(i + step, len(pts))) for i in range(0, len(pts), step)]
     if len(chunks) <= 1:
-        _bilinear_chunk(filled, reach_flat, origin, 1.0 / cell_m, pts, out)
+        _bilinear_chunk(filled, reachable, origin, 1.0 / cell_m, pts, out)
         return out
     with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as ex:
-        list(ex.map(lambda c: _bilinear_chunk(filled, reach_flat, origin, 1.0 / cell_m, pts[c], out[c]), chunks))
+        list(ex.map(lambda c: _bilinear_chunk(filled, reachable, origin, 1.0 / cell_m, pts[c], out[c]), chunks))
     return out
 
 
@@ -210,8 +207,8 @@ class GeodesicField:
 
     def distance(self, points_xy_m) -> np.ndarray:
         """(N, 2) world x, y (metres) -> (N,) float32 geodesic distance to the goal, bilinear
-        between cell centres; +inf where the nearest cell is unreachable or the point lies
-        outside the grid. Never NaN."""
+        between cell centres; +inf where none of the four surrounding cells is reachable or the
+        point lies outside the grid. Never NaN."""
         return bilinear_lookup(self._filled, self._reach, self.origin_xy_m, self.cell_m, points_xy_m)
 
 
@@ -262,14 +259,17 @@ class GeodesicFields:
         j0 = torch.floor(fj).long().clamp(0, Y - 2)
         tx, ty = fi - i0, fj - j0
         base = goal_ids.long().reshape(-1, *([1] * (fi.dim() - 1))) * (X * Y)
-        flat, rflat = F.reshape(-1), R.reshape(-1)
         k = base + i0 * Y + j0
-        v00, v01, v10, v11 = flat[k], flat[k + 1], flat[k + Y], flat[k + Y + 1]
-        a = v00 + ty * (v01 - v00)
-        b = v10 + ty * (v11 - v10)
-        val = a + tx * (b - a)
-        near = base + torch.round(fi.clamp(0, X - 1)).long() * Y + torch.round(fj.clamp(0, Y - 1)).long()
-        ok = inside & rflat[near]
+
+        def blend(flat):
+            v00, v01, v10, v11 = flat[k], flat[k + 1], flat[k + Y], flat[k + Y + 1]
+            a = v00 + ty * (v01 - v00)
+            b = v10 + ty * (v11 - v10)
+            return a + tx * (b - a)
+
+        den = blend(R.reshape(-1))
+        val = blend(F.reshape(-1)) / den.clamp(min=1e-6)
+        ok = inside & (den > 1e-6)
         return torch.where(ok, val, torch.full_like(val, unreachable_m))
 
 

@@ -106,15 +106,22 @@ def _source(kind: str, path: Path) -> dict:
     return {"kind": kind, "path": str(path), "size_bytes": path.stat().st_size, "sha256": file_sha256(path)}
 
 
-def import_episodes(source_dir, store_dir, cfg: ImportConfig, *, overwrite: bool = False, progress=None) -> ImportReport:
-    """Read every scene under ``source_dir`` and write a new store at ``store_dir``.
+def import_episodes(source_dir, store_dir, cfg: ImportConfig, *, overwrite: bool = False, progress=None,
+                    scenes: list[str] | None = None) -> ImportReport:
+    """Read every scene under ``source_dir`` (or only the scene ids in ``scenes``) and write a
+    new store at ``store_dir``.
 
     All inputs are discovered and their tables validated before the first pixel is
     decoded; the store appears only when everything is written (StoreBuilder).
     """
     t0 = time.perf_counter()
     source = Path(source_dir)
-    scenes = idn.discover(source)
+    found = idn.discover(source)
+    if scenes:
+        missing = sorted(set(scenes) - {sc.scene_id for sc in found})
+        if missing:
+            raise InputDataError(source, f"no scene {', '.join(missing)} here (found: {', '.join(sc.scene_id for sc in found)})")
+    scenes = [sc for sc in found if not scenes or sc.scene_id in scenes]
     mesh_root = Path(cfg.mesh_root) if cfg.mesh_root else None
     if mesh_root is None and (source / "meshes").is_dir():
         mesh_root = source / "meshes"  # the layout `sidp-data synth` writes

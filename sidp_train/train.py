@@ -63,6 +63,8 @@ class TrainConfig:
     candidate_sampler: str = "ddpm"  # how candidates are drawn: ddpm (10 steps, stochastic) or ddim
     candidate_ddim_steps: int = 5
     imitation_no_goal_share: float = 0.25  # imitation: share of samples trained with the no-goal embedding
+    imitation_hindsight_share: float = 0.75  # imitation: share of samples whose goal is a random expert waypoint
+    imitation_min_goal_waypoint: int = 4  # ... at least this many waypoints ahead (0.8-1 m at NavDP's speed)
     critic_weight: float = 0.1  # imitation: weight of the critic loss (NavDP's generate-then-filter)
     device: str = "cpu"
     policy: dict = field(default_factory=lambda: asdict(SmallPolicyConfig()))
@@ -330,10 +332,17 @@ class Trainer:
         small = [self.store.starts(s).small() for s, _ in keys]
         path = np.stack([sm[layout.START_EXPERT_PATH][i] for sm, (_, i) in zip(small, keys)]).astype(np.float32)
         valid = np.stack([sm[layout.START_EXPERT_VALID][i] for sm, (_, i) in zip(small, keys)])
-        label = torch.from_numpy(path_to_label(path)).to(self.device)
-        label = torch.where(torch.from_numpy(valid)[..., None].to(self.device), label, torch.zeros_like(label))
+        # Hindsight goals: a random waypoint of the expert path becomes the point goal and the
+        # path stops there (zero deltas after it), so the policy learns to reach goals at any
+        # distance within its horizon and to stop, not only to drive 24 waypoints ahead.
         last = np.maximum(valid.sum(1) - 1, 0)
-        goal = torch.from_numpy(path[np.arange(B), last]).to(self.device)
+        lo = np.minimum(self.cfg.imitation_min_goal_waypoint, last)
+        j = np.where(self.np_rng.random(B) < self.cfg.imitation_hindsight_share,
+                     (lo + self.np_rng.random(B) * (last - lo + 1)).astype(int).clip(0, last), last)
+        keep = np.arange(path.shape[1])[None, :] <= j[:, None]
+        path = np.where(keep[..., None], path, path[np.arange(B), j][:, None])
+        label = torch.from_numpy(path_to_label(path)).to(self.device)
+        goal = torch.from_numpy(path[np.arange(B), j]).to(self.device)
         no_goal = torch.from_numpy(self.np_rng.random(B) < self.cfg.imitation_no_goal_share).to(self.device)
         noise = torch.randn_like(label)
         t = torch.randint(0, self.schedule.num_train_timesteps, (B,), device=self.device)

@@ -12,14 +12,15 @@ from sidp_train.cli import app as train_app
 runner = CliRunner()
 
 
-@pytest.mark.parametrize("args", [[], ["synth"], ["import-episodes"], ["store"], ["store", "info"], ["preview"], ["demo"]])
+@pytest.mark.parametrize("args", [[], ["synth"], ["import-episodes"], ["build-esdf"], ["sample-goals"], ["store"], ["store", "info"],
+                                  ["preview"], ["demo"]])
 def test_data_help(args):
     res = runner.invoke(data_app, [*args, "--help"])
     assert res.exit_code == 0, res.output
     assert "Usage" in res.output
 
 
-@pytest.mark.parametrize("args", [[], ["inspect"]])
+@pytest.mark.parametrize("args", [[], ["inspect"], ["run"], ["eval"], ["plan"]])
 def test_train_help(args):
     res = runner.invoke(train_app, [*args, "--help"])
     assert res.exit_code == 0, res.output
@@ -36,7 +37,9 @@ def test_demo_end_to_end(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "2 scenes" in proc.stdout
     pics = sorted((tmp_path / "demo" / "previews").glob("*.png"))
-    assert len(pics) == 2 and all(p.stat().st_size > 10_000 for p in pics)
+    names = " ".join(p.name for p in pics)
+    assert len(pics) == 6 and "_start.png" in names and "esdf_" in names and "_goals.png" in names
+    assert all(p.stat().st_size > 10_000 for p in pics)
     proc = subprocess.run([sys.executable, "-m", "sidp_train.cli", "inspect", str(tmp_path / "demo" / "store")],
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr

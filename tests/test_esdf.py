@@ -29,6 +29,7 @@ from sidp_data.esdf import (
 
 H = 0.05
 CFG = EsdfConfig(voxel_size_m=H)
+EXACT_CFG = EsdfConfig(voxel_size_m=H, distance_method="exact")
 # The contract: within half a voxel of the exact distance wherever |d| >= one voxel.
 HALF_VOXEL_M = 0.5 * H
 # Float32 distances: Open3D queried in world and in origin-relative coordinates (as
@@ -149,7 +150,8 @@ def test_grid_conventions():
 @pytest.mark.parametrize(
     "field, value",
     [("voxel_size_m", 0.0), ("voxel_size_m", float("nan")), ("margin_m", -1.0), ("max_voxels", 0),
-     ("exact_band_voxels", -1.0), ("exact_band_voxels", float("nan")), ("closed_free_fraction", 1.5)],
+     ("exact_band_voxels", -1.0), ("exact_band_voxels", float("nan")), ("closed_free_fraction", 1.5),
+     ("distance_method", "fast")],
 )
 def test_config_validation_names_field_and_value(field, value):
     with pytest.raises(ValueError) as err:
@@ -396,7 +398,7 @@ def test_points_from_a_box_surface_match_the_mesh():
     v, f = mesh_arrays(trimesh.creation.box(extents, T))
     # Row layout with cover sqrt(0.007^2 + 0.007^2) < POINT_COVER_M.
     pts = np.concatenate(list(surface_samples(v, f, row_spacing=0.007, along_spacing=0.014)))
-    res_m = esdf_from_mesh(v, f, CFG)
+    res_m = esdf_from_mesh(v, f, EXACT_CFG)
     res_p = esdf_from_points(pts, CFG, grid=res_m.grid, source="pointcloud.ply")
     assert res_p.seed_source == "boundary"
     d = exact_unsigned(v, f, res_m.grid)
@@ -418,9 +420,9 @@ def test_band_mode_is_exact_in_the_band_and_bounded_beyond():
     v, f = concat(parts)
     band_voxels = 1.5
     cfg = EsdfConfig(voxel_size_m=H, exact_band_voxels=band_voxels)
-    exact = esdf_from_mesh(v, f, CFG)
+    exact = esdf_from_mesh(v, f, EXACT_CFG)
     for grid in (exact.grid, VoxelGrid((0.5, 0.4, 0.2), H, (30, 28, 20))):  # whole scene; a crop of it
-        ref = exact if grid is exact.grid else esdf_from_mesh(v, f, CFG, grid=grid)
+        ref = exact if grid is exact.grid else esdf_from_mesh(v, f, EXACT_CFG, grid=grid)
         # Exact mode on a crop still sees the walls beyond it.
         assert np.abs(np.abs(ref.esdf_m) - exact_unsigned(v, f, grid)).max() <= FLOAT32_SLACK_M
         res = esdf_from_mesh(v, f, cfg, grid=grid)
@@ -485,3 +487,43 @@ def test_gradient_norm_is_one_away_from_surfaces():
     away = ndimage.binary_erosion(np.abs(res.esdf_m) >= 2 * H, iterations=1)
     med = np.median(norm[away])
     assert abs(med - 1.0) <= GRAD_MEDIAN_TOL, med
+
+
+# --------------------------------------------------------------------------------------------
+# Certified distances (the default): within h/2 of Open3D's exact distance, one-sided checks
+
+
+def _certified_vs_exact(v, f, grid, seeds=None):
+    res = esdf_from_mesh(v, f, CFG, grid=grid, seeds_m=seeds)
+    ex = esdf_from_mesh(v, f, EXACT_CFG, grid=grid, seeds_m=seeds)
+    assert np.array_equal(res.free, ex.free)
+    d = exact_unsigned(v, f, grid)
+    far = d >= H
+    err = np.abs(np.abs(res.esdf_m) - d)[far]
+    assert err.max() <= HALF_VOXEL_M + FLOAT32_SLACK_M, f"{err.max() / H:.3f} voxels"
+    assert res.stats["n_exact_queries"] < grid.n_voxels
+    return res, d
+
+
+def test_certified_far_from_any_surface():
+    # A small box in a big empty grid: most voxels > 20 voxels away, certified by the lattices.
+    v, f = mesh_arrays(trimesh.creation.box((0.3, 0.2, 0.25), translation_matrix((0.01, 0.02, -0.01))))
+    grid = VoxelGrid((-1.6, -1.55, -1.5), H, (64, 62, 60))
+    res, d = _certified_vs_exact(v, f, grid)
+    assert d.max() > 20 * H
+    assert res.stats["n_exact_queries"] < 0.1 * grid.n_voxels
+
+
+def test_certified_convex_box_corners():
+    T = translation_matrix((0.013, -0.021, 0.007)) @ rotation_matrix(0.5, (1, 1, 0.3))
+    v, f = mesh_arrays(trimesh.creation.box((0.8, 0.6, 0.5), T))
+    grid = VoxelGrid((-0.9, -0.85, -0.8), H, (36, 34, 32))
+    _certified_vs_exact(v, f, grid)
+
+
+def test_certified_thin_oblique_wall():
+    T = translation_matrix((0.0, 0.0, 0.6)) @ rotation_matrix(math.radians(27), (0, 0, 1)) @ rotation_matrix(
+        math.radians(11), (1, 0, 0))
+    v, f = mesh_arrays(trimesh.creation.box((1.2, 0.1, 1.0), T))  # a 0.1 m wall: two voxels thick
+    grid = VoxelGrid.around(np.stack([v.min(0), v.max(0)]), H, 0.6)
+    _certified_vs_exact(v, f, grid)

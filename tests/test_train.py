@@ -52,6 +52,7 @@ def test_two_steps_finite_and_resume_exactly(store_maps, tmp_path, mode):
     assert ck["step"] == 3 and "optimizer" in ck and "lr_schedule" in ck and "rng" in ck
     conf = json.loads((full / "config.json").read_text())
     assert conf["mode"] == mode
+    assert list((full / "tensorboard").glob("events.out.tfevents.*")), "TensorBoard events next to metrics.jsonl"
 
 
 def test_sidp_logs_components_ess_and_curriculum(store_maps, tmp_path):

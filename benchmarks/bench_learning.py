@@ -49,9 +49,14 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--sidp-batch-size", type=int, default=8)
     ap.add_argument("--eval-episodes", type=int, default=150)
+    ap.add_argument("--sidp-lr", type=float, default=1e-4)
+    ap.add_argument("--progress-normalised", action="store_true",
+                    help="progress / d_init (collisions then outweigh progress; Table I's literal form does not)")
+    ap.add_argument("--reuse-imitation", action="store_true", help="keep an imitation run already in --work")
     args = ap.parse_args()
 
     from sidp_train.evaluate import EvalConfig, evaluate
+    from sidp_train.reward import RewardConfig
     from sidp_train.selfimitation import SelfImitationConfig
     from sidp_train.train import TrainConfig, latest_checkpoint, train
 
@@ -63,16 +68,21 @@ def main() -> None:
 
     t = time.perf_counter()
     im_dir = args.work / "runs" / "imitation"
-    train(TrainConfig(store=str(train_store), out_dir=str(im_dir), mode="imitation", steps=args.imitation_steps,
-                      batch_size=args.batch_size, lr=3e-4, warmup_steps=50, ckpt_every=500), progress=False)
+    if not (args.reuse_imitation and latest_checkpoint(im_dir)):
+        train(TrainConfig(store=str(train_store), out_dir=str(im_dir), mode="imitation", steps=args.imitation_steps,
+                          batch_size=args.batch_size, lr=3e-4, warmup_steps=50, ckpt_every=500), progress=False)
     t_im = time.perf_counter() - t
     im_ck = latest_checkpoint(im_dir)
 
     t = time.perf_counter()
-    si_dir = args.work / "runs" / "sidp"
+    si_dir = args.work / "runs" / ("sidp_norm" if args.progress_normalised else "sidp")
+    import shutil
+
+    shutil.rmtree(si_dir, ignore_errors=True)
     train(TrainConfig(store=str(train_store), out_dir=str(si_dir), mode="sidp", steps=args.sidp_steps,
-                      batch_size=args.sidp_batch_size, lr=5e-5, warmup_steps=10, ckpt_every=50, init_checkpoint=str(im_ck),
-                      sidp=asdict(SelfImitationConfig())), progress=False)
+                      batch_size=args.sidp_batch_size, lr=args.sidp_lr, warmup_steps=10, ckpt_every=50, init_checkpoint=str(im_ck),
+                      sidp=asdict(SelfImitationConfig()),
+                      reward=asdict(RewardConfig(progress_normalised=args.progress_normalised))), progress=False)
     t_si = time.perf_counter() - t
     si_ck = latest_checkpoint(si_dir)
 

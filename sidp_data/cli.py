@@ -10,6 +10,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from sidp_data.errors import SidpError
@@ -33,10 +34,11 @@ def cli_errors(fn):
         try:
             return fn(*args, **kwargs)
         except SidpError as err:
-            console.print(f"[red]error:[/red] {err}", highlight=False, soft_wrap=True)
+            # escape: a message may hold brackets (pip install 'sidp[ray]') that rich would eat.
+            console.print(f"[red]error:[/red] {escape(str(err))}", highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
         except ValueError as err:
-            console.print(f"[red]invalid option:[/red] {err}", highlight=False, soft_wrap=True)
+            console.print(f"[red]invalid option:[/red] {escape(str(err))}", highlight=False, soft_wrap=True)
             raise typer.Exit(2) from None
 
     return wrapper
@@ -210,26 +212,9 @@ def sample_goals_cmd(
 
 
 def _print_store(store_path: Path) -> None:
-    from sidp_data.store import Store
+    from sidp_data.cli_store import print_store_info
 
-    info = Store.open(store_path).summary()
-    out.print(f"[bold]{info['path']}[/bold]  {info['format']}  (sidp {info['tool_version']}, built {info['created_utc']})")
-    t = Table("scene", "layout", "episodes", "frames", "starts", "image", "depth median (m)", "sources")
-    for r in info["scenes"]:
-        kinds = ", ".join(sorted({src["kind"] for src in r["sources"]})) or "-"
-        t.add_row(r["scene_id"], r["layout"], str(r["n_episodes"]), str(r["n_frames"]), str(r["n_starts"]),
-                  f"{r['image_width_px']}x{r['image_height_px']}", f"{r['depth_median_m']:.2f}", kinds)
-    out.print(t)
-    out.print(f"{len(info['scenes'])} scenes, {info['n_starts']} starts, {info['size_bytes'] / 1e6:.1f} MB")
-    for name, st in info["stages"].items():
-        out.print(f"stage {name}: config sha256 {st['config_sha256'][:12]}  {st['config']}", highlight=False)
-
-
-@store_app.command("info")
-@cli_errors
-def store_info(store: Path = typer.Argument(..., help="Store folder.")):
-    """Format version, scenes, counts and sizes of a store, and how it was built."""
-    _print_store(store)
+    print_store_info(store_path)
 
 
 @app.command()
@@ -279,9 +264,17 @@ def demo(
         out.print(f"wrote {p}")
 
 
+# Commands defined in their own modules register on `app` / `store_app` when imported.
+import sidp_data.cli_pipeline  # noqa: E402,F401
+import sidp_data.cli_store  # noqa: E402,F401
+
+
 def main() -> None:
     app()
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Plug-in commands register on the importable module, not on __main__: run that one.
+    from sidp_data.cli import main as _main
+
+    sys.exit(_main())

@@ -454,35 +454,36 @@ class GoalsReport:
 def sample_goals(store_path, cfg: GoalConfig, *, scenes: list[str] | None = None, preview_dir: Path | None = None) -> GoalsReport:
     """Sample goals for the chosen scenes (default all). All scenes are computed before
     anything is written: bad input anywhere leaves the store unchanged."""
-    from sidp_data.store import Store, update_header_stage
+    from sidp_data.store import Store, store_lock, update_header_stage
 
     store = Store.open(store_path)
-    ids = list(scenes) if scenes else store.scenes
-    for sid in ids:
-        store._check_scene(sid)
-    navs = {sid: store.nav(sid) for sid in ids}  # a scene without maps fails here, naming it
-    results = {}
-    warnings = []
-    for sid in ids:
-        nav = navs[sid]
-        try:
-            sg = sample_scene_goals(sid, nav.traversable, nav.island, nav.origin_xy_m, nav.voxel_size_m,
-                                    store.start_table(sid).to_pylist(), cfg)
-        except InputDataError as err:
-            raise InputDataError(store.root / layout.SCENES_DIR / sid, err.problem) from None
-        if sg.skipped_starts:
-            warnings.append(f"{sid}: skipped {sg.skipped_starts} starts whose base cell is not traversable")
-        if sg.shortfall:
-            warnings.append(f"{sid}: could not fill " + ", ".join(
-                f"{k} ({sg.requested[k] - n}/{sg.requested[k]} goals)" for k, n in sg.shortfall.items()))
-        results[sid] = sg
-    previews = []
-    for sid, sg in results.items():
-        write_scene_goals(store.root, sg, cfg)
-    if preview_dir is not None:
-        from sidp_data.preview import write_goals_preview
+    with store_lock(store.root, stage="sample-goals"):
+        ids = list(scenes) if scenes else store.scenes
+        for sid in ids:
+            store._check_scene(sid)
+        navs = {sid: store.nav(sid) for sid in ids}  # a scene without maps fails here, naming it
+        results = {}
+        warnings = []
+        for sid in ids:
+            nav = navs[sid]
+            try:
+                sg = sample_scene_goals(sid, nav.traversable, nav.island, nav.origin_xy_m, nav.voxel_size_m,
+                                        store.start_table(sid).to_pylist(), cfg)
+            except InputDataError as err:
+                raise InputDataError(store.root / layout.SCENES_DIR / sid, err.problem) from None
+            if sg.skipped_starts:
+                warnings.append(f"{sid}: skipped {sg.skipped_starts} starts whose base cell is not traversable")
+            if sg.shortfall:
+                warnings.append(f"{sid}: could not fill " + ", ".join(
+                    f"{k} ({sg.requested[k] - n}/{sg.requested[k]} goals)" for k, n in sg.shortfall.items()))
+            results[sid] = sg
+        previews = []
+        for sid, sg in results.items():
+            write_scene_goals(store.root, sg, cfg)
+        if preview_dir is not None:
+            from sidp_data.preview import write_goals_preview
 
-        for sid in results:
-            previews.append(write_goals_preview(Store.open(store.root), sid, Path(preview_dir) / f"{sid}_goals.png"))
-    update_header_stage(store.root, "sample-goals", {**json.loads(json.dumps(asdict(cfg))), "scenes": ids})
-    return GoalsReport(results, warnings, previews)
+            for sid in results:
+                previews.append(write_goals_preview(Store.open(store.root), sid, Path(preview_dir) / f"{sid}_goals.png"))
+        update_header_stage(store.root, "sample-goals", {**json.loads(json.dumps(asdict(cfg))), "scenes": ids})
+        return GoalsReport(results, warnings, previews)

@@ -382,24 +382,25 @@ def build_esdf(store_path, cfg: MapsConfig, *, scenes: list[str] | None = None, 
     leaves the store unchanged; each scene's arrays are then replaced by rename, and
     ``store.json`` records the stage's config last.
     """
-    from sidp_data.store import Store, update_header_stage
+    from sidp_data.store import Store, store_lock, update_header_stage
 
     store = Store.open(store_path)
-    ids = list(scenes) if scenes else store.scenes
-    for sid in ids:
-        store._check_scene(sid)
-    if (mesh is not None or pointcloud is not None) and len(ids) != 1:
-        raise ValueError("--mesh/--pointcloud apply to one scene: give exactly one --scene")
-    built = [build_scene_maps(store, sid, cfg, mesh=mesh, pointcloud=pointcloud) for sid in ids]
-    previews = []
-    for m in built:
-        write_scene_maps(store.root, m, cfg)
-        if preview is not None:
-            from sidp_data.preview import write_esdf_preview
+    with store_lock(store.root, stage="build-esdf"):
+        ids = list(scenes) if scenes else store.scenes
+        for sid in ids:
+            store._check_scene(sid)
+        if (mesh is not None or pointcloud is not None) and len(ids) != 1:
+            raise ValueError("--mesh/--pointcloud apply to one scene: give exactly one --scene")
+        built = [build_scene_maps(store, sid, cfg, mesh=mesh, pointcloud=pointcloud) for sid in ids]
+        previews = []
+        for m in built:
+            write_scene_maps(store.root, m, cfg)
+            if preview is not None:
+                from sidp_data.preview import write_esdf_preview
 
-            p = Path(preview) if len(built) == 1 else Path(preview).with_name(f"{Path(preview).stem}_{m.scene_id}.png")
-            write_esdf_preview(Store.open(store.root), m.scene_id, p)
-            previews.append(p)
-    update_header_stage(store.root, "build-esdf", {**json.loads(json.dumps(asdict(cfg))), "scenes": ids,
-                                                   "sources": {m.scene_id: m.source for m in built}})
-    return BuildReport(ids, {m.scene_id: m.stats for m in built}, previews)
+                p = Path(preview) if len(built) == 1 else Path(preview).with_name(f"{Path(preview).stem}_{m.scene_id}.png")
+                write_esdf_preview(Store.open(store.root), m.scene_id, p)
+                previews.append(p)
+        update_header_stage(store.root, "build-esdf", {**json.loads(json.dumps(asdict(cfg))), "scenes": ids,
+                                                       "sources": {m.scene_id: m.source for m in built}})
+        return BuildReport(ids, {m.scene_id: m.stats for m in built}, previews)

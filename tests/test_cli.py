@@ -13,7 +13,7 @@ runner = CliRunner()
 
 
 @pytest.mark.parametrize("args", [[], ["synth"], ["import-episodes"], ["build-esdf"], ["sample-goals"], ["store"], ["store", "info"],
-                                  ["preview"], ["demo"]])
+                                  ["preview"], ["demo"], ["run"]])
 def test_data_help(args):
     res = runner.invoke(data_app, [*args, "--help"])
     assert res.exit_code == 0, res.output

@@ -11,7 +11,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from sidp_data.cli import app, cli_errors, console, out
-from sidp_data.errors import SidpError
 
 MAX_WARNINGS_SHOWN = 20
 
@@ -34,16 +33,7 @@ def run_cmd(
 
     Scenes are independent tasks: a failing scene does not stop the others, and a re-run
     skips scenes already built with the same config (an interrupted run resumes)."""
-    # Messages name recipe sections ("[build-esdf] ...") and extras ("sidp[ray]"): printed
-    # here with markup escaped, as cli_errors' format, so rich does not eat them.
-    try:
-        _run(recipe, executor, workers, address, allow_partial, store, work_dir, overwrite)
-    except SidpError as err:
-        console.print(f"[red]error:[/red] {escape(str(err))}", highlight=False, soft_wrap=True)
-        raise typer.Exit(1) from None
-    except ValueError as err:
-        console.print(f"[red]invalid option:[/red] {escape(str(err))}", highlight=False, soft_wrap=True)
-        raise typer.Exit(2) from None
+    _run(recipe, executor, workers, address, allow_partial, store, work_dir, overwrite)
 
 
 def _run(recipe, executor, workers, address, allow_partial, store, work_dir, overwrite) -> None:

@@ -53,6 +53,7 @@ def main() -> None:
     ap.add_argument("--progress-normalised", action="store_true",
                     help="progress / d_init (collisions then outweigh progress; Table I's literal form does not)")
     ap.add_argument("--reuse-imitation", action="store_true", help="keep an imitation run already in --work")
+    ap.add_argument("--freeze-encoder", action="store_true", help="SIDP fine-tunes the decoder only")
     args = ap.parse_args()
 
     from sidp_train.evaluate import EvalConfig, evaluate
@@ -75,13 +76,13 @@ def main() -> None:
     im_ck = latest_checkpoint(im_dir)
 
     t = time.perf_counter()
-    si_dir = args.work / "runs" / ("sidp_norm" if args.progress_normalised else "sidp")
+    si_dir = args.work / "runs" / ("sidp" + ("_norm" if args.progress_normalised else "") + ("_frozen" if args.freeze_encoder else ""))
     import shutil
 
     shutil.rmtree(si_dir, ignore_errors=True)
     train(TrainConfig(store=str(train_store), out_dir=str(si_dir), mode="sidp", steps=args.sidp_steps,
                       batch_size=args.sidp_batch_size, lr=args.sidp_lr, warmup_steps=10, ckpt_every=50, init_checkpoint=str(im_ck),
-                      sidp=asdict(SelfImitationConfig()),
+                      sidp=asdict(SelfImitationConfig()), freeze_encoder=args.freeze_encoder,
                       reward=asdict(RewardConfig(progress_normalised=args.progress_normalised))), progress=False)
     t_si = time.perf_counter() - t
     si_ck = latest_checkpoint(si_dir)

@@ -74,6 +74,7 @@ def run(
     ckpt_every: int = typer.Option(50, help="Checkpoint every this many steps (and at the end)."),
     device: str = typer.Option("cpu", help="torch device (cuda under torchrun uses LOCAL_RANK)."),
     no_resume: bool = typer.Option(False, help="Ignore checkpoints already in --out."),
+    freeze_encoder: bool = typer.Option(False, help="Keep the observation encoder fixed (train the decoder only)."),
 ):
     """Train: imitation pre-training or SIDP fine-tuning (torchrun --nproc_per_node G for several GPUs)."""
     import os
@@ -89,7 +90,8 @@ def run(
 
     cfg = TrainConfig(store=str(store), out_dir=str(out), mode=mode, steps=steps, batch_size=batch_size, lr=lr, seed=seed,
                       init_checkpoint=str(init_checkpoint) if init_checkpoint else None, scenes=tuple(scene or ()),
-                      sidp=asdict(sidp), ckpt_every=ckpt_every, device=device, resume=not no_resume)
+                      sidp=asdict(sidp), ckpt_every=ckpt_every, device=device, resume=not no_resume,
+                      freeze_encoder=freeze_encoder)
     last = train(cfg)
     out.mkdir(parents=True, exist_ok=True)
     shown = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in last.items()}

@@ -47,6 +47,10 @@ class NavPolicy(nn.Module):
     def critic(self, context: Tensor, paths: Tensor) -> Tensor:
         raise NotImplementedError
 
+    def encoder_parameters(self):
+        """Parameters of the observation encoder (frozen by ``--freeze-encoder``)."""
+        raise NotImplementedError
+
     def forward(self, rgb: Tensor, depth: Tensor, x_t: Tensor, t: Tensor, goal: Tensor, no_goal: Tensor,
                 repeats: int = 1, critic_paths: Tensor | None = None):
         """The training pass in one call (what DDP wraps): encode the B observations, repeat
@@ -119,6 +123,9 @@ class SmallNavPolicy(NavPolicy):
 
     def arch(self) -> dict:
         return {"class": type(self).__name__, **asdict(self.cfg)}
+
+    def encoder_parameters(self):
+        return [*self.rgb_enc.parameters(), *self.depth_enc.parameters()]
 
     def encode(self, rgb: Tensor, depth: Tensor) -> Tensor:
         B, M = rgb.shape[:2]

@@ -66,6 +66,7 @@ class TrainConfig:
     imitation_hindsight_share: float = 0.75  # imitation: share of samples whose goal is a random expert waypoint
     imitation_min_goal_waypoint: int = 4  # ... at least this many waypoints ahead (0.8-1 m at NavDP's speed)
     critic_weight: float = 0.1  # imitation: weight of the critic loss (NavDP's generate-then-filter)
+    freeze_encoder: bool = False  # keep the observation encoder fixed (fine-tuning from few admitted scenarios)
     device: str = "cpu"
     policy: dict = field(default_factory=lambda: asdict(SmallPolicyConfig()))
     sidp: dict = field(default_factory=lambda: asdict(SelfImitationConfig()))
@@ -230,7 +231,10 @@ class Trainer:
         if cfg.init_checkpoint:
             model, _ = policy_from_checkpoint(cfg.init_checkpoint)
             load_weights_strict(self.model, model.state_dict(), cfg.init_checkpoint)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        if cfg.freeze_encoder:
+            for p in self.model.encoder_parameters():
+                p.requires_grad_(False)
+        self.optimizer = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad], lr=cfg.lr)
         self.lr_sched = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _lr_lambda(cfg.warmup_steps, cfg.steps))
         ck_path = latest_checkpoint(self.out) if cfg.resume else None
         if ck_path is not None:

@@ -160,3 +160,14 @@ def test_torchrun_two_processes(store_maps, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert len(losses(out)) == 2  # only rank 0 logs
     assert latest_checkpoint(out).name == "step_000002.pt"
+
+
+def test_freeze_encoder_keeps_it_fixed(store_maps, tmp_path):
+    from sidp_train.train import Trainer
+
+    tr = Trainer(cfg(store_maps, tmp_path / "f", mode="imitation", steps=1, freeze_encoder=True), progress=False)
+    before = [p.detach().clone() for p in tr.model.encoder_parameters()]
+    head = tr.model.action_out.weight.detach().clone()
+    tr.run()
+    assert all(torch.equal(a, b) for a, b in zip(before, tr.model.encoder_parameters()))
+    assert not torch.equal(head, tr.model.action_out.weight)

@@ -124,7 +124,8 @@ def eval_cmd(
                      ddim_steps=ddim_steps, max_episodes=max_episodes, max_geodesic_m=max_geodesic_m,
                      success_radius_m=success_radius_m, rsr=not no_rsr, rsr_episodes=rsr_episodes, seed=seed)
     res = evaluate(cfg)
-    t = Table("metric", "value", title=f"{checkpoint} on {store} ({res['episodes']} episodes, {method})")
+    Console(width=140).print(f"{checkpoint} on {store}: {res['episodes']} episodes, {method}", highlight=False)
+    t = Table("metric", "value")
     for k in ("SR", "SPL", "CR", "DTG", "EA", "RSR"):
         if k in res:
             t.add_row(k, f"{res[k]:.3f}")

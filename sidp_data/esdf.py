@@ -474,6 +474,17 @@ def _check_not_closed(free: np.ndarray, surface: np.ndarray, grid: VoxelGrid, bo
         )
 
 
+def _free_space(surface: np.ndarray, grid: VoxelGrid, seeds_m, bounds_m: np.ndarray, config: EsdfConfig, source,
+                stats: dict, what: str) -> tuple[np.ndarray, str]:
+    """Flood fill from the seeds (or the boundary), refusing a closed source seeded from outside."""
+    t = time.perf_counter()
+    free, seed_source = _flood_free(surface, grid, seeds_m, source, stats)
+    if seed_source == "boundary" and config.closed_free_fraction > 0:
+        _check_not_closed(free, surface, grid, bounds_m, config, source, stats, what)
+    stats["flood_s"] = time.perf_counter() - t
+    return free, seed_source
+
+
 def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: VoxelGrid, stats: dict) -> None:
     """Mark free the surface voxels whose centre a free neighbour sees without crossing a triangle.
 
@@ -798,11 +809,7 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
         raise InputDataError(source, "the mesh does not intersect the ESDF grid")
     stats["rasterise_s"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    free, seed_source = _flood_free(surface, grid, seeds_m, source, stats)
-    if seed_source == "boundary" and config.closed_free_fraction > 0:
-        _check_not_closed(free, surface, grid, bounds, config, source, stats, "mesh")
-    stats["flood_s"] = time.perf_counter() - t
+    free, seed_source = _free_space(surface, grid, seeds_m, bounds, config, source, stats, "mesh")
 
     # Open3D works in float32: the scene and every query are placed relative to the grid origin
     # so that far-from-origin coordinates (UTM, 1e6 m: 0.06 m ulp) keep their precision.
@@ -861,11 +868,7 @@ def esdf_from_points(obstacle_points_m, config: EsdfConfig, *, seeds_m: np.ndarr
         raise InputDataError(source, "no obstacle points lie inside the ESDF grid")
     stats["rasterise_s"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    free, seed_source = _flood_free(surface, grid, seeds_m, source, stats)
-    if seed_source == "boundary" and config.closed_free_fraction > 0:
-        _check_not_closed(free, surface, grid, bounds, config, source, stats, "point cloud")
-    stats["flood_s"] = time.perf_counter() - t
+    free, seed_source = _free_space(surface, grid, seeds_m, bounds, config, source, stats, "point cloud")
 
     t = time.perf_counter()
     from scipy.spatial import cKDTree

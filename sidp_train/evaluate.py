@@ -89,10 +89,7 @@ class Evaluator:
 
     def _world_paths(self, scen, paths_start):
         pose = torch.tensor(np.stack([self.world.start_pose(s.scene_id, s.start_id) for s in scen]), dtype=torch.float32)
-        c, s_ = torch.cos(pose[:, 2])[:, None], torch.sin(pose[:, 2])[:, None]
-        x = pose[:, :1] + c * paths_start[..., 0] - s_ * paths_start[..., 1]
-        y = pose[:, 1:2] + s_ * paths_start[..., 0] + c * paths_start[..., 1]
-        return torch.stack([x, y], -1), pose
+        return World.start_to_world(paths_start, pose), pose
 
     def _collided(self, scen, xy, pose) -> np.ndarray:
         dense = densify(xy[:, None], pose[:, :2], self.rcfg.densify_step_m)[:, 0]

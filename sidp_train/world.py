@@ -87,13 +87,18 @@ class World:
 
     # -- frames ------------------------------------------------------------------------
     @staticmethod
+    def start_to_world(path: Tensor, base_pose: Tensor) -> Tensor:
+        """(B, ..., 2+) start-frame waypoints -> (B, ..., 2) world xy, with (B, 3) start poses."""
+        shape = (-1,) + (1,) * (path.dim() - 2)
+        c, s = torch.cos(base_pose[:, 2]).reshape(shape), torch.sin(base_pose[:, 2]).reshape(shape)
+        x = base_pose[:, 0].reshape(shape) + c * path[..., 0] - s * path[..., 1]
+        y = base_pose[:, 1].reshape(shape) + s * path[..., 0] + c * path[..., 1]
+        return torch.stack([x, y], dim=-1)
+
+    @staticmethod
     def labels_to_world(labels: Tensor, base_pose: Tensor) -> Tensor:
         """(B, N, H, 3) labels -> (B, N, H, 2) world xy of the waypoints, with (B, 3) start poses."""
-        path = label_to_path(labels)  # start frame
-        c, s = torch.cos(base_pose[:, 2])[:, None, None], torch.sin(base_pose[:, 2])[:, None, None]
-        x = base_pose[:, 0][:, None, None] + c * path[..., 0] - s * path[..., 1]
-        y = base_pose[:, 1][:, None, None] + s * path[..., 0] + c * path[..., 1]
-        return torch.stack([x, y], dim=-1)
+        return World.start_to_world(label_to_path(labels), base_pose)
 
     # -- lookups for the reward ---------------------------------------------------------
     def esdf_fn(self, scene_ids: list[str]):

@@ -29,11 +29,17 @@ Method (``esdf_from_mesh``), chosen by measurement (``benchmarks/bench_esdf.py``
    a block with corners c, trilinear weights w_c, node distances d_c and closest points q_c,
    U = min_c |x - q_c| >= d (the q_c lie on the surface) and L^2 = sum_c w_c d_c^2 -
    sum_c w_c |x - c|^2 <= d^2 (d^2 = |x|^2 - f with f(x) = max_q 2 x.q - |q|^2 convex: Jensen).
-   Where U - L <= h the midpoint is written; the other voxels (near the surface, ~7 % of the
-   benchmark room) get exact queries. Measured on the benchmark room (2.4 M voxels, 109k faces,
-   2 noisy cores): max error 0.500 voxel, p99 0.41 at d >= h; 3.9x Open3D
-   ``compute_signed_distance`` (about 2.3-3 M voxels/s, 18 B/voxel tracemalloc); the issue's
-   10 M voxels/s and 5x are NOT met (rasterise + BVH + sign refine alone take ~0.2 s).
+   Where U - L <= h the midpoint is written. Voxels holding a surface sample need no query at
+   all: their centre is within sqrt(3)/2 h of that sample, so sqrt(3)/4 h is within 0.433 h.
+   The 2-voxel lattice reuses the 4-voxel lattice's nodes; the other voxels (near the surface,
+   ~4 % of the benchmark room) get exact queries. Measured on the benchmark room (2.4 M voxels,
+   109k faces, 2 cores shared with another job): max error 0.500 voxel, p99 0.41 at d >= h;
+   3.3-3.7x Open3D ``compute_signed_distance``, 4.6-6.4 M voxels/s, 17 B/voxel tracemalloc.
+   The issue's 10 M voxels/s and 5x are NOT met. Where the time goes (unloaded): Open3D
+   closest-point queries at ~0.5 us each (42k nodes at 4 voxels, 185k at 2 voxels, 105k voxels)
+   0.2 s, the BVH build 0.05 s, rasterisation 0.07 s, bound arithmetic 0.07 s. The 2-voxel
+   lattice is what the bounds need within ~6 voxels of a plane (both bounds are off by about
+   (lattice spacing)^2 / distance there), so the query count has a floor near 10 % of the voxels.
    ``distance_method="exact"`` queries every voxel centre (~1x Open3D). Grid transforms
    were measured and miss the half-voxel contract away from the surface: the ``edt`` distance
    to the surface voxels is off by up to 0.78 voxel on the benchmark room (convex corners are
@@ -115,6 +121,9 @@ _CLOSED_HIDDEN_DEPTH_VOXELS = 2.5
 _CLOSED_HIDDEN_SURFACE_FRACTION = 0.01
 # Certified mode: node lattices (voxels between exact queries), coarse to fine.
 _CERT_LEVELS = (4, 2)
+# Certified mode: the value written at a voxel holding a surface sample, in voxels: the middle
+# of [0, sqrt(3)/2], the range of the distance from its centre to the surface.
+_SURFACE_VOXEL_DISTANCE_VOXELS = math.sqrt(3.0) / 4.0
 # Margin for float32 rounding of the bounds (closest points at metre scale: ~1e-6 m).
 _CERT_SLACK_M = 1e-5
 
@@ -572,12 +581,14 @@ def _exact_distance_all(unsigned_query, grid: VoxelGrid) -> tuple[np.ndarray, in
 
 
 def _certified_level(closest, shape: tuple, h: float, s: int, out: np.ndarray, need: np.ndarray | None,
-                     stats: dict) -> None:
+                     stats: dict, coarser: tuple | None = None) -> tuple:
     """Fill the NaN voxels of ``out`` whose distance two bounds pin to within h/2.
 
     Exact closest points ``q_c`` are queried at the nodes of a lattice of spacing ``s`` voxels
-    (``need``: per-block mask of the blocks worth querying, None = all). For a voxel x in a
-    block with corners c (trilinear weights w_c):
+    (``need``: per-block mask of the blocks worth querying, None = all). ``coarser``: the
+    ``(s, q, d2)`` returned by a fully queried level whose spacing is a multiple of ``s``: its
+    nodes are nodes of this level too and are copied, not queried again. Returns ``(s, q, d2)``.
+    For a voxel x in a block with corners c (trilinear weights w_c):
 
     * upper bound U = min_c |x - q_c| (every q_c lies on the surface);
     * lower bound L = sqrt(sum_c w_c d_c^2 - sum_c w_c |x - c|^2): d^2(x) = |x|^2 - f(x) with
@@ -597,18 +608,27 @@ def _certified_level(closest, shape: tuple, h: float, s: int, out: np.ndarray, n
             for cy in (0, 1):
                 for cz in (0, 1):
                     node_need[cx : cx + nb[0], cy : cy + nb[1], cz : cz + nb[2]] |= need
-    ijk = np.argwhere(node_need)
-    stats["n_node_queries"] = stats.get("n_node_queries", 0) + len(ijk)
-    if len(ijk) == 0:
-        return
     # Node offsets from the block origin, relative coordinates (float32 precision near the origin).
     q = np.full(nn + [3], np.float32(1e18), dtype=np.float32)
     d2 = np.zeros(nn, dtype=np.float32)
-    pts = (ijk * (s * h)).astype(np.float32)
-    qq = closest(pts)
-    rel = qq - pts
-    q[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = rel  # q_c - c
-    d2[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = np.einsum("ij,ij->i", rel, rel)
+    if coarser is not None:
+        s_c, q_c, d2_c = coarser
+        k = s_c // s
+        if k * s != s_c:
+            raise ValueError(f"coarser lattice spacing {s_c} is not a multiple of {s}")
+        nk = [min(-(-n // k), m) for n, m in zip(nn, q_c.shape[:3])]  # shared nodes per axis
+        q[: nk[0] * k : k, : nk[1] * k : k, : nk[2] * k : k] = q_c[: nk[0], : nk[1], : nk[2]]
+        d2[: nk[0] * k : k, : nk[1] * k : k, : nk[2] * k : k] = d2_c[: nk[0], : nk[1], : nk[2]]
+        node_need[: nk[0] * k : k, : nk[1] * k : k, : nk[2] * k : k] = False
+    ijk = np.argwhere(node_need)
+    stats["n_node_queries"] = stats.get("n_node_queries", 0) + len(ijk)
+    if len(ijk) == 0 and need is not None and not need.any():
+        return s, q, d2
+    if len(ijk):
+        pts = (ijk * (s * h)).astype(np.float32)
+        rel = closest(pts) - pts
+        q[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = rel  # q_c - c
+        d2[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = np.einsum("ij,ij->i", rel, rel)
     t = (np.arange(s) / s).astype(np.float32)
     off = (np.arange(s) * h).astype(np.float32)  # voxel offset from its block origin, metres
     et = ((s * h) ** 2 * t * (1 - t)).astype(np.float32)
@@ -652,18 +672,32 @@ def _certified_level(closest, shape: tuple, h: float, s: int, out: np.ndarray, n
         ok = ok.reshape(n_bx * s, nby * s, nbz * s)[: x1 - x0, :Y, :Z]
         fill = ok & np.isnan(cur)
         cur[fill] = mid[fill]
+    return s, q, d2
 
 
-def _certified_distance(closest, unsigned_query, grid: VoxelGrid, stats: dict) -> np.ndarray:
+def _certified_distance(closest, unsigned_query, grid: VoxelGrid, stats: dict,
+                        surface: np.ndarray | None = None) -> np.ndarray:
     """(X, Y, Z) float32 unsigned distances within h/2 of exact (see ``_certified_level``):
     bounds from a 4-voxel node lattice, then a 2-voxel one in the blocks still open, then
-    exact queries at the voxels left (near the surface)."""
+    exact queries at the voxels left (near the surface).
+
+    ``surface`` (X, Y, Z) bool, optional: voxels known to hold a point of the surface (the
+    rasterised samples). Such a voxel's centre is within sqrt(3)/2 h of that point, so
+    0 <= d <= sqrt(3)/2 h there and ``_SURFACE_VOXEL_DISTANCE`` (sqrt(3)/4 h) is within
+    0.433 h of d: certified without a query.
+    """
     h = grid.voxel_size_m
     out = np.full(grid.shape, np.nan, dtype=np.float32)
+    if surface is not None:
+        out[surface] = np.float32(_SURFACE_VOXEL_DISTANCE_VOXELS * h)
+        stats["n_surface_certified"] = int(np.count_nonzero(surface))
     stats["n_node_queries"] = 0
     need = None
+    coarser = None
     for s in _CERT_LEVELS:
-        _certified_level(closest, grid.shape, h, s, out, need, stats)
+        level = _certified_level(closest, grid.shape, h, s, out, need, stats, coarser)
+        # Only a fully queried level can hand its nodes down.
+        coarser = level if need is None else None
         open_ = np.isnan(out)
         # Blocks of the next (finer) level that still hold an open voxel.
         if s != _CERT_LEVELS[-1]:
@@ -762,7 +796,7 @@ def _distances(query, local: VoxelGrid, surface: np.ndarray, rasterise, grid: Vo
             return out
         stats["distance_mode_note"] = "band mode needs a padded grid over max_voxels: exact everywhere"
     elif closest is not None and config.distance_method == "certified":
-        out = _certified_distance(closest, query, local, stats)
+        out = _certified_distance(closest, query, local, stats, surface=surface)
         stats["distance_mode"] = "certified (within h/2 of exact)"
         return out
     out, stats["n_exact_queries"] = _exact_distance_all(query, local)

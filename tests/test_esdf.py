@@ -499,10 +499,39 @@ def _certified_vs_exact(v, f, grid, seeds=None):
     assert np.array_equal(res.free, ex.free)
     d = exact_unsigned(v, f, grid)
     far = d >= H
-    err = np.abs(np.abs(res.esdf_m) - d)[far]
-    assert err.max() <= HALF_VOXEL_M + FLOAT32_SLACK_M, f"{err.max() / H:.3f} voxels"
+    err = np.abs(np.abs(res.esdf_m) - d)
+    assert err[far].max() <= HALF_VOXEL_M + FLOAT32_SLACK_M, f"{err[far].max() / H:.3f} voxels"
+    # Nearer than a voxel too: surface voxels get sqrt(3)/4 h without a query, within 0.433 h.
+    assert err.max() <= HALF_VOXEL_M + FLOAT32_SLACK_M, f"{err.max() / H:.3f} voxels near the surface"
+    assert res.stats["n_surface_certified"] > 0
     assert res.stats["n_exact_queries"] < grid.n_voxels
     return res, d
+
+
+def test_certified_lattice_nodes_are_queried_once():
+    import open3d as o3d
+
+    from sidp_data.esdf import _certified_distance, _open3d_scene
+
+    v, f = mesh_arrays(trimesh.creation.box((0.5, 0.4, 0.3), rotation_matrix(0.4, (0, 0, 1))))
+    grid = VoxelGrid((0.0, 0.0, 0.0), H, (40, 38, 30))
+    scene = _open3d_scene(v + np.array([1.0, 0.95, 0.75]), f)
+    asked = []
+
+    def closest(c):
+        asked.append(c.copy())
+        return scene.compute_closest_points(o3d.core.Tensor(c))["points"].numpy()
+
+    def query(c):
+        return scene.compute_distance(o3d.core.Tensor(c)).numpy()
+
+    stats = {}
+    out = _certified_distance(closest, query, grid, stats)
+    pts = np.concatenate(asked)
+    assert len(asked) == 2  # the 4-voxel lattice, then the 2-voxel one
+    assert len(np.unique(pts, axis=0)) == len(pts) == stats["n_node_queries"]
+    d = query(grid.centers().reshape(-1, 3)).reshape(grid.shape)
+    assert np.abs(out - d).max() <= HALF_VOXEL_M + FLOAT32_SLACK_M
 
 
 def test_certified_far_from_any_surface():

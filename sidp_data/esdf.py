@@ -369,26 +369,16 @@ def surface_samples(vertices: np.ndarray, faces: np.ndarray, row_spacing: float 
 
 
 def _rasterise_mesh(vertices_m: np.ndarray, faces: np.ndarray, grid: VoxelGrid) -> tuple[np.ndarray, int]:
-    """(X, Y, Z) bool: voxels holding a surface sample; and the number of samples."""
-    v_idx = grid.world_to_index(vertices_m)
+    """(X, Y, Z) bool: voxels holding a surface sample (``surface_samples``' layout, compiled:
+    ``_esdf_kernels.rasterise_triangles``); and the number of samples."""
+    from sidp_data import _esdf_kernels as K
+
+    v_idx = np.ascontiguousarray(grid.world_to_index(vertices_m), dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
     surface = np.zeros(grid.shape, dtype=bool)
-    # Face chunks over two threads (numpy releases the GIL); both only ever write True into
-    # the shared mask, so their writes need no lock.
-    n_chunks = max(1, min(64, len(faces) // 4096))
-    bounds = np.linspace(0, len(faces), n_chunks + 1).astype(np.int64)
-
-    def work(i):
-        n = 0
-        for pts in surface_samples(v_idx, faces[bounds[i] : bounds[i + 1]]):
-            n += len(pts)
-            _mark_voxels(surface, pts)
-        return n
-
-    if n_chunks == 1:
-        return surface, work(0)
-    with ThreadPoolExecutor(max_workers=_N_THREADS) as ex:
-        n = sum(ex.map(work, range(n_chunks)))
-    return surface, n
+    n_chunks = max(1, min(256, len(f) // 512))
+    n = K.rasterise_triangles(v_idx, f, _ROW_SPACING_VOXELS, _ALONG_SPACING_VOXELS, surface, n_chunks)
+    return surface, int(n)
 
 
 def _rasterise_points(points_m: np.ndarray, grid: VoxelGrid) -> np.ndarray:
@@ -595,12 +585,15 @@ def _certified_level(closest, shape: tuple, h: float, s: int, out: np.ndarray, n
       f(x) = max_q (2 x.q - |q|^2) convex, so by Jensen sum_c w_c f(c) >= f(x), and
       sum_c w_c |c|^2 - |x|^2 = sum_c w_c |x - c|^2 =: E(x).
 
-    Where U - L <= h the midpoint is within h/2 of the exact distance, and is written to ``out``.
+    Where U - L <= h the midpoint is within h/2 of the exact distance, and is written to ``out``
+    (``_esdf_kernels.certify_blocks``).
     """
-    X, Y, Z = shape
+    from sidp_data import _esdf_kernels as K
+
     nb = [-(-n // s) for n in shape]  # blocks cover voxels [0, nb * s)
     nn = [b + 1 for b in nb]
     if need is None:
+        need = np.ones(nb, dtype=bool)
         node_need = np.ones(nn, dtype=bool)
     else:
         node_need = np.zeros(nn, dtype=bool)
@@ -608,7 +601,7 @@ def _certified_level(closest, shape: tuple, h: float, s: int, out: np.ndarray, n
             for cy in (0, 1):
                 for cz in (0, 1):
                     node_need[cx : cx + nb[0], cy : cy + nb[1], cz : cz + nb[2]] |= need
-    # Node offsets from the block origin, relative coordinates (float32 precision near the origin).
+    # Closest point minus node position, metres relative to the grid origin (float32 precision).
     q = np.full(nn + [3], np.float32(1e18), dtype=np.float32)
     d2 = np.zeros(nn, dtype=np.float32)
     if coarser is not None:
@@ -622,56 +615,12 @@ def _certified_level(closest, shape: tuple, h: float, s: int, out: np.ndarray, n
         node_need[: nk[0] * k : k, : nk[1] * k : k, : nk[2] * k : k] = False
     ijk = np.argwhere(node_need)
     stats["n_node_queries"] = stats.get("n_node_queries", 0) + len(ijk)
-    if len(ijk) == 0 and need is not None and not need.any():
-        return s, q, d2
     if len(ijk):
         pts = (ijk * (s * h)).astype(np.float32)
         rel = closest(pts) - pts
         q[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = rel  # q_c - c
         d2[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = np.einsum("ij,ij->i", rel, rel)
-    t = (np.arange(s) / s).astype(np.float32)
-    off = (np.arange(s) * h).astype(np.float32)  # voxel offset from its block origin, metres
-    et = ((s * h) ** 2 * t * (1 - t)).astype(np.float32)
-    e_blk = et[:, None, None] + et[None, :, None] + et[None, None, :]  # (s, s, s)
-    nby, nbz = nb[1], nb[2]
-    step = max(1, _BATCH_POINTS // (s * s * s * nby * nbz))
-    slack = np.float32(_CERT_SLACK_M)
-    for b0 in range(0, nb[0], step):
-        b1 = min(nb[0], b0 + step)
-        x0, x1 = b0 * s, min(X, b1 * s)
-        cur = out[x0:x1]
-        if not np.isnan(cur).any():
-            continue
-        u2 = None
-        for cx in (0, 1):
-            for cy in (0, 1):
-                for cz in (0, 1):
-                    # q_c relative to the block origin: (q_c - c) + corner offset.
-                    r = q[b0 + cx : b1 + cx, cy : cy + nby, cz : cz + nbz]  # (nbx, nby, nbz, 3)
-                    a = (off[None, :, None, None] - (r[:, None, :, :, 0] + cx * s * h)) ** 2  # (nbx, s, nby, nbz)
-                    b = (off[None, :, None, None] - (r[:, None, :, :, 1] + cy * s * h)) ** 2
-                    c = (off[None, :, None, None] - (r[:, None, :, :, 2] + cz * s * h)) ** 2
-                    val = a[:, :, :, None, :, None] + b.transpose(0, 2, 1, 3)[:, None, :, :, :, None]
-                    val = val + c.transpose(0, 2, 3, 1)[:, None, :, None, :, :]
-                    u2 = val if u2 is None else np.minimum(u2, val, out=u2)
-        dd = d2[b0 : b1 + 1]  # (nbx + 1, nby + 1, nbz + 1)
-        az = dd[:, :, :-1, None] * (1 - t) + dd[:, :, 1:, None] * t  # (nbx+1, nby+1, nbz, s)
-        ay = az[:, :-1, None] * (1 - t)[None, None, :, None, None] + az[:, 1:, None] * t[None, None, :, None, None]
-        lo2 = ay[:-1, None] * (1 - t)[None, :, None, None, None, None]
-        lo2 += ay[1:, None] * t[None, :, None, None, None, None]  # (nbx, s, nby, s, nbz, s)
-        lo2 -= e_blk[None, :, None, :, None, :]
-        np.maximum(lo2, 0, out=lo2)
-        lo = np.sqrt(lo2, out=lo2)
-        up = np.sqrt(u2, out=u2)
-        ok = (up - lo) <= np.float32(h) - slack
-        mid = lo
-        mid += up
-        mid *= np.float32(0.5)
-        n_bx = b1 - b0
-        mid = mid.reshape(n_bx * s, nby * s, nbz * s)[: x1 - x0, :Y, :Z]
-        ok = ok.reshape(n_bx * s, nby * s, nbz * s)[: x1 - x0, :Y, :Z]
-        fill = ok & np.isnan(cur)
-        cur[fill] = mid[fill]
+    K.certify_blocks(out, q, d2, s, float(h), need, _CERT_SLACK_M)
     return s, q, d2
 
 
@@ -698,13 +647,12 @@ def _certified_distance(closest, unsigned_query, grid: VoxelGrid, stats: dict,
         level = _certified_level(closest, grid.shape, h, s, out, need, stats, coarser)
         # Only a fully queried level can hand its nodes down.
         coarser = level if need is None else None
-        open_ = np.isnan(out)
         # Blocks of the next (finer) level that still hold an open voxel.
         if s != _CERT_LEVELS[-1]:
             s2 = _CERT_LEVELS[_CERT_LEVELS.index(s) + 1]
             nb = [-(-n // s2) for n in grid.shape]
             pad = [(0, b * s2 - n) for b, n in zip(nb, grid.shape)]
-            o = np.pad(open_, pad)
+            o = np.pad(np.isnan(out), pad)
             need = o.reshape(nb[0], s2, nb[1], s2, nb[2], s2).any(axis=(1, 3, 5))
     X, Y, Z = grid.shape
     n = 0

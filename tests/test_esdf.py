@@ -454,6 +454,30 @@ def test_surface_samples_cover_every_triangle_point():
     assert dist.max() <= SAMPLE_COVER_RADIUS_VOXELS + 1e-4
 
 
+def test_compiled_rasteriser_marks_the_voxels_of_the_reference_samples():
+    # The compiled rasteriser (float64) must mark the voxels that the reference sample layout
+    # (surface_samples, float32) marks; they may differ only for samples within float32
+    # rounding of a voxel face, which random vertices make vanishingly rare.
+    from sidp_data.esdf import _mark_voxels, _rasterise_mesh
+
+    r = rng(5)
+    tris = r.uniform(0.2, 1.8, (300, 3, 3))
+    tris[:40, 2] = tris[:40, 0] + r.uniform(-0.02, 0.02, (40, 3))  # slivers and needles
+    tris[40:60] = tris[40:60, :1] + r.uniform(-0.01, 0.01, (20, 3, 3))  # sub-voxel triangles
+    v = tris.reshape(-1, 3)
+    f = np.arange(len(v)).reshape(-1, 3)
+    grid = VoxelGrid((0.013, -0.021, 0.007), 0.05, (38, 41, 37))  # cuts some triangles off
+    mask, n = _rasterise_mesh(v, f, grid)
+    ref = np.zeros(grid.shape, dtype=bool)
+    n_ref = 0
+    for pts in surface_samples(grid.world_to_index(v), f):
+        n_ref += len(pts)
+        _mark_voxels(ref, pts)
+    assert n == n_ref
+    assert np.count_nonzero(mask != ref) <= 1e-4 * np.count_nonzero(ref), np.count_nonzero(mask != ref)
+    assert np.count_nonzero(ref) > 1000
+
+
 def test_trilinear_linear_field_outside_and_map_coordinates():
     g = VoxelGrid((-0.3, 0.2, 0.1), 0.1, (12, 9, 7))
     c = g.centers().astype(np.float64)

@@ -34,7 +34,7 @@ def _mark(px, py, pz, mask):
     mask[i, j, k] = True
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def rasterise_triangles(v_idx, faces, row_spacing, along_spacing, mask, n_chunks):
     """Mark ``mask`` (X, Y, Z) bool at the voxels holding a sample of the triangles.
 
@@ -96,7 +96,7 @@ def rasterise_triangles(v_idx, faces, row_spacing, along_spacing, mask, n_chunks
     return counts.sum()
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def certify_blocks(out, q_rel, d2, s, h, need, slack):
     """Fill the NaN voxels of ``out`` whose distance two bounds pin to within h/2 (in place).
 
@@ -194,3 +194,19 @@ def _certify_slab(out, q_rel, d2, s, h, need, slack, bx):
                             out[xi, yj, zk] = 0.5 * (up + lo)
                             n_w += 1
     return n_w
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def open_blocks(out, s):
+    """(ceil(X / s), ceil(Y / s), ceil(Z / s)) bool: the blocks of ``s`` voxels holding a NaN."""
+    X, Y, Z = out.shape
+    nbx, nby, nbz = -(-X // s), -(-Y // s), -(-Z // s)
+    res = np.zeros((nbx, nby, nbz), dtype=np.bool_)
+    for bx in prange(nbx):
+        for xi in range(bx * s, min(X, bx * s + s)):
+            for yj in range(Y):
+                by = yj // s
+                for zk in range(Z):
+                    if math.isnan(out[xi, yj, zk]):
+                        res[bx, by, zk // s] = True
+    return res

@@ -537,7 +537,9 @@ def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: Vox
 # Distances
 
 
-def _open3d_scene(vertices_m: np.ndarray, faces: np.ndarray):
+def _open3d_scene(vertices_m: np.ndarray, faces: np.ndarray, build: bool = False):
+    """An Open3D ``RaycastingScene`` of the triangles; ``build``: build its BVH now (Open3D
+    otherwise builds it at the first query)."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
@@ -545,6 +547,8 @@ def _open3d_scene(vertices_m: np.ndarray, faces: np.ndarray):
         o3d.core.Tensor(np.ascontiguousarray(vertices_m, dtype=np.float32)),
         o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
     )
+    if build:
+        scene.test_occlusions(o3d.core.Tensor(np.zeros((1, 6), dtype=np.float32)))
     return scene
 
 
@@ -635,6 +639,8 @@ def _certified_distance(closest, unsigned_query, grid: VoxelGrid, stats: dict,
     0 <= d <= sqrt(3)/2 h there and ``_SURFACE_VOXEL_DISTANCE`` (sqrt(3)/4 h) is within
     0.433 h of d: certified without a query.
     """
+    from sidp_data import _esdf_kernels as K
+
     h = grid.voxel_size_m
     out = np.full(grid.shape, np.nan, dtype=np.float32)
     if surface is not None:
@@ -649,23 +655,13 @@ def _certified_distance(closest, unsigned_query, grid: VoxelGrid, stats: dict,
         coarser = level if need is None else None
         # Blocks of the next (finer) level that still hold an open voxel.
         if s != _CERT_LEVELS[-1]:
-            s2 = _CERT_LEVELS[_CERT_LEVELS.index(s) + 1]
-            nb = [-(-n // s2) for n in grid.shape]
-            pad = [(0, b * s2 - n) for b, n in zip(nb, grid.shape)]
-            o = np.pad(np.isnan(out), pad)
-            need = o.reshape(nb[0], s2, nb[1], s2, nb[2], s2).any(axis=(1, 3, 5))
-    X, Y, Z = grid.shape
-    n = 0
-    step = max(1, _BATCH_POINTS // (Y * Z))
-    for x0 in range(0, X, step):
-        x1 = min(X, x0 + step)
-        slab = out[x0:x1]
-        ijk = np.argwhere(np.isnan(slab))
-        if len(ijk) == 0:
-            continue
-        slab[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = unsigned_query(grid.centers_of(ijk + [x0, 0, 0]))
-        n += len(ijk)
-    stats["n_exact_queries"] = n
+            need = K.open_blocks(out, _CERT_LEVELS[_CERT_LEVELS.index(s) + 1])
+    flat = out.reshape(-1)
+    todo = np.flatnonzero(np.isnan(flat))
+    for i in range(0, len(todo), _BATCH_POINTS):
+        idx = todo[i : i + _BATCH_POINTS]
+        flat[idx] = unsigned_query(grid.centers_of(np.stack(np.unravel_index(idx, grid.shape), axis=1)))
+    stats["n_exact_queries"] = int(len(todo))
     return out
 
 
@@ -783,23 +779,29 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
     _check_budget(grid, config, source)
     stats.update(n_voxels=grid.n_voxels, n_faces=int(len(f)), shape=list(grid.shape))
 
-    t = time.perf_counter()
-    surface, n_samples = _rasterise_mesh(v, f, grid)
-    stats["n_surface_samples"] = n_samples
-    stats["n_surface_voxels"] = int(np.count_nonzero(surface))
-    if stats["n_surface_voxels"] == 0:
-        raise InputDataError(source, "the mesh does not intersect the ESDF grid")
-    stats["rasterise_s"] = time.perf_counter() - t
-
-    free, seed_source = _free_space(surface, grid, seeds_m, bounds, config, source, stats, "mesh")
-
     # Open3D works in float32: the scene and every query are placed relative to the grid origin
-    # so that far-from-origin coordinates (UTM, 1e6 m: 0.06 m ulp) keep their precision.
+    # so that far-from-origin coordinates (UTM, 1e6 m: 0.06 m ulp) keep their precision. Its BVH
+    # is built in a background thread (Open3D releases the GIL) while the surface is
+    # rasterised and flood-filled here: the flood fill is single-threaded.
+    with ThreadPoolExecutor(max_workers=1) as ex:
+        scene_job = ex.submit(_open3d_scene, v - np.asarray(grid.origin_m), f, True)
+        t = time.perf_counter()
+        surface, n_samples = _rasterise_mesh(v, f, grid)
+        stats["n_surface_samples"] = n_samples
+        stats["n_surface_voxels"] = int(np.count_nonzero(surface))
+        if stats["n_surface_voxels"] == 0:
+            raise InputDataError(source, "the mesh does not intersect the ESDF grid")
+        stats["rasterise_s"] = time.perf_counter() - t
+
+        free, seed_source = _free_space(surface, grid, seeds_m, bounds, config, source, stats, "mesh")
+
+        t = time.perf_counter()
+        scene = scene_job.result()
+        stats["bvh_wait_s"] = time.perf_counter() - t
     t = time.perf_counter()
     local = _local_grid(grid)
-    scene = _open3d_scene(v - np.asarray(grid.origin_m), f)
     _refine_surface_sign(free, surface, scene, local, stats)
-    stats["sign_refine_s"] = time.perf_counter() - t  # includes Open3D's BVH build
+    stats["sign_refine_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
     import open3d as o3d

@@ -12,14 +12,19 @@ machine pays the compilation (a few seconds).
 from __future__ import annotations
 
 import math
+import threading
 
 import numba
 import numpy as np
 from numba import njit, prange
 
-# OpenMP first: numba's default tries TBB first and warns on every run where the system TBB is
-# older than it wants (Debian's is); the work queue is the always-available fallback.
-numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+# numba's work queue: always present and safe across fork (a forked child, e.g. a
+# multiprocessing worker or the benchmark's memory probe, may run the kernels again; GNU
+# OpenMP aborts there), and it does not try the system TBB (which warns when it is older than
+# numba wants, as Debian's is). It is not safe for concurrent launches, so every launch holds
+# _LAUNCH (the kernels are short; threads calling esdf_from_mesh take turns only inside them).
+numba.config.THREADING_LAYER = "workqueue"
+_LAUNCH = threading.Lock()
 
 @njit(cache=True, inline="always")
 def _mark(px, py, pz, mask):
@@ -35,7 +40,7 @@ def _mark(px, py, pz, mask):
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def rasterise_triangles(v_idx, faces, row_spacing, along_spacing, mask, n_chunks):
+def _rasterise_triangles(v_idx, faces, row_spacing, along_spacing, mask, n_chunks):
     """Mark ``mask`` (X, Y, Z) bool at the voxels holding a sample of the triangles.
 
     ``v_idx`` (V, 3) float64 vertices in voxel index coordinates, ``faces`` (F, 3) int64.
@@ -97,7 +102,7 @@ def rasterise_triangles(v_idx, faces, row_spacing, along_spacing, mask, n_chunks
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def certify_blocks(out, q_rel, d2, s, h, need, slack):
+def _certify_blocks(out, q_rel, d2, s, h, need, slack):
     """Fill the NaN voxels of ``out`` whose distance two bounds pin to within h/2 (in place).
 
     Lattice of spacing ``s`` voxels; node (a, b, c) sits at voxel (a s, b s, c s). ``q_rel``
@@ -197,7 +202,7 @@ def _certify_slab(out, q_rel, d2, s, h, need, slack, bx):
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def open_blocks(out, s):
+def _open_blocks(out, s):
     """(ceil(X / s), ceil(Y / s), ceil(Z / s)) bool: the blocks of ``s`` voxels holding a NaN."""
     X, Y, Z = out.shape
     nbx, nby, nbz = -(-X // s), -(-Y // s), -(-Z // s)
@@ -210,3 +215,21 @@ def open_blocks(out, s):
                     if math.isnan(out[xi, yj, zk]):
                         res[bx, by, zk // s] = True
     return res
+
+
+def rasterise_triangles(v_idx, faces, row_spacing, along_spacing, mask, n_chunks):
+    """See ``_rasterise_triangles``; one launch at a time."""
+    with _LAUNCH:
+        return _rasterise_triangles(v_idx, faces, row_spacing, along_spacing, mask, n_chunks)
+
+
+def certify_blocks(out, q_rel, d2, s, h, need, slack):
+    """See ``_certify_blocks``; one launch at a time."""
+    with _LAUNCH:
+        return _certify_blocks(out, q_rel, d2, s, h, need, slack)
+
+
+def open_blocks(out, s):
+    """See ``_open_blocks``; one launch at a time."""
+    with _LAUNCH:
+        return _open_blocks(out, s)

@@ -32,14 +32,16 @@ Method (``esdf_from_mesh``), chosen by measurement (``benchmarks/bench_esdf.py``
    Where U - L <= h the midpoint is written. Voxels holding a surface sample need no query at
    all: their centre is within sqrt(3)/2 h of that sample, so sqrt(3)/4 h is within 0.433 h.
    The 2-voxel lattice reuses the 4-voxel lattice's nodes; the other voxels (near the surface,
-   ~4 % of the benchmark room) get exact queries. Measured on the benchmark room (2.4 M voxels,
-   109k faces, 2 cores shared with another job): max error 0.500 voxel, p99 0.41 at d >= h;
-   3.3-3.7x Open3D ``compute_signed_distance``, 4.6-6.4 M voxels/s, 17 B/voxel tracemalloc.
-   The issue's 10 M voxels/s and 5x are NOT met. Where the time goes (unloaded): Open3D
-   closest-point queries at ~0.5 us each (42k nodes at 4 voxels, 185k at 2 voxels, 105k voxels)
-   0.2 s, the BVH build 0.05 s, rasterisation 0.07 s, bound arithmetic 0.07 s. The 2-voxel
-   lattice is what the bounds need within ~6 voxels of a plane (both bounds are off by about
-   (lattice spacing)^2 / distance there), so the query count has a floor near 10 % of the voxels.
+   ~4 % of the benchmark room) get exact queries. The rasterisation and bound loops are compiled
+   (``sidp_data._esdf_kernels``, numba). Measured on the benchmark room (2.4 M voxels inside the
+   room, 109k faces, 2 cores): max error 0.500 voxel, p99 0.41 at d >= h; 5.1x Open3D
+   ``compute_signed_distance`` (4.2x on the 4.3 M-voxel grid around the mesh), 7.6 M voxels/s,
+   13 B/voxel tracemalloc. The issue's 10 M voxels/s is NOT met: Open3D closest-point queries
+   at ~0.5 us each (42k nodes at 4 voxels, 185k at 2 voxels, 87k voxels) take 0.16 s and its
+   BVH build 0.05 s of the 0.32 s. The 2-voxel lattice is what the bounds need within ~6
+   voxels of a plane (both bounds are off by about (lattice spacing)^2 / distance there), so
+   the query count has a floor near 10 % of the voxels. On the grid around the mesh, faces lie
+   on voxel centres, and the layer of voxels exactly one voxel from them needs exact queries.
    ``distance_method="exact"`` queries every voxel centre (~1x Open3D). Grid transforms
    were measured and miss the half-voxel contract away from the surface: the ``edt`` distance
    to the surface voxels is off by up to 0.78 voxel on the benchmark room (convex corners are
@@ -779,25 +781,23 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
     _check_budget(grid, config, source)
     stats.update(n_voxels=grid.n_voxels, n_faces=int(len(f)), shape=list(grid.shape))
 
+    t = time.perf_counter()
+    surface, n_samples = _rasterise_mesh(v, f, grid)
+    stats["n_surface_samples"] = n_samples
+    stats["n_surface_voxels"] = int(np.count_nonzero(surface))
+    if stats["n_surface_voxels"] == 0:
+        raise InputDataError(source, "the mesh does not intersect the ESDF grid")
+    stats["rasterise_s"] = time.perf_counter() - t
+
+    free, seed_source = _free_space(surface, grid, seeds_m, bounds, config, source, stats, "mesh")
+
     # Open3D works in float32: the scene and every query are placed relative to the grid origin
-    # so that far-from-origin coordinates (UTM, 1e6 m: 0.06 m ulp) keep their precision. Its BVH
-    # is built in a background thread (Open3D releases the GIL) while the surface is
-    # rasterised and flood-filled here: the flood fill is single-threaded.
-    with ThreadPoolExecutor(max_workers=1) as ex:
-        scene_job = ex.submit(_open3d_scene, v - np.asarray(grid.origin_m), f, True)
-        t = time.perf_counter()
-        surface, n_samples = _rasterise_mesh(v, f, grid)
-        stats["n_surface_samples"] = n_samples
-        stats["n_surface_voxels"] = int(np.count_nonzero(surface))
-        if stats["n_surface_voxels"] == 0:
-            raise InputDataError(source, "the mesh does not intersect the ESDF grid")
-        stats["rasterise_s"] = time.perf_counter() - t
-
-        free, seed_source = _free_space(surface, grid, seeds_m, bounds, config, source, stats, "mesh")
-
-        t = time.perf_counter()
-        scene = scene_job.result()
-        stats["bvh_wait_s"] = time.perf_counter() - t
+    # so that far-from-origin coordinates (UTM, 1e6 m: 0.06 m ulp) keep their precision. (Its
+    # BVH build was measured in a background thread during rasterisation and flood fill: no
+    # faster on 2 cores, both sides use them.)
+    t = time.perf_counter()
+    scene = _open3d_scene(v - np.asarray(grid.origin_m), f, True)
+    stats["bvh_s"] = time.perf_counter() - t
     t = time.perf_counter()
     local = _local_grid(grid)
     _refine_surface_sign(free, surface, scene, local, stats)

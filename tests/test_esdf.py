@@ -580,3 +580,31 @@ def test_certified_thin_oblique_wall():
     v, f = mesh_arrays(trimesh.creation.box((1.2, 0.1, 1.0), T))  # a 0.1 m wall: two voxels thick
     grid = VoxelGrid.around(np.stack([v.min(0), v.max(0)]), H, 0.6)
     _certified_vs_exact(v, f, grid)
+
+
+def _esdf_in_child(conn):
+    v, f = mesh_arrays(trimesh.creation.box((0.4, 0.3, 0.2)))
+    res = esdf_from_mesh(v, f, CFG)
+    conn.send(float(np.abs(res.esdf_m).sum()))
+    conn.close()
+
+
+def test_compiled_kernels_survive_fork_and_threads():
+    # A forked worker (multiprocessing's default on Linux) runs the kernels again after the
+    # parent has; two threads may build ESDFs at once. Both must give the serial result.
+    import multiprocessing as mp
+    from concurrent.futures import ThreadPoolExecutor
+
+    v, f = mesh_arrays(trimesh.creation.box((0.4, 0.3, 0.2)))
+    ref = float(np.abs(esdf_from_mesh(v, f, CFG).esdf_m).sum())
+    ctx = mp.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_esdf_in_child, args=(send,))
+    proc.start()
+    assert recv.poll(120), "the forked child did not answer"
+    assert recv.recv() == pytest.approx(ref, rel=1e-6)
+    proc.join(30)
+    assert proc.exitcode == 0
+    with ThreadPoolExecutor(max_workers=2) as ex:
+        sums = list(ex.map(lambda _: float(np.abs(esdf_from_mesh(v, f, CFG).esdf_m).sum()), range(4)))
+    assert sums == pytest.approx([ref] * 4, rel=1e-6)

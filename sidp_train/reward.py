@@ -28,6 +28,18 @@ Decisions where Table I leaves room (each one a config field, so it can be overr
   reward stays finite and of the usual scale (no 1e6 placeholder swamping the softmax).
   Such an end never docks (with either ``dock_distance``).
 - A densified point whose ESDF is NaN counts as a collision (an unknown is not free).
+- ``collision_mode``: Table I adds ``-lambda_col`` to a colliding path and scores its
+  progress, step cost and docking on the whole path ("penalty", the default and the paper
+  literal). With the literal weights a path that cuts through an obstacle to the goal then
+  outscores every collision-free path that stops more than ~2 m short (progress pays 5 per
+  metre and docking up to 10, the collision costs 10), so the self-imitation targets drift
+  towards colliding paths (measured on the synthetic benchmark: the collision rate of
+  fresh samples rises). ``collision_mode="terminal"`` reads the collision as the end of the
+  episode, as in an executed rollout where the robot stops at the crash: L_path, d_t,
+  progress and docking are measured on the path up to its last waypoint before the first
+  colliding point (the start if the first segment collides), and a colliding path never
+  docks (it did not arrive). A colliding path then scores at least lambda_col below the
+  collision-free path that stops where it crashed. Same weights, same terms.
 
 Glossary: B scenarios (start-goal pairs), N candidate paths per scenario, H waypoints per
 path (NavDP: 24), M densified points per path. All coordinates are world-frame metres
@@ -51,6 +63,7 @@ EsdfFn = Callable[[Tensor], Tensor]
 GeodesicFn = Callable[[Tensor], Tensor]
 
 _DOCK_DISTANCES = ("geodesic", "euclidean")
+_COLLISION_MODES = ("penalty", "terminal")
 
 
 @dataclass(frozen=True)
@@ -70,6 +83,9 @@ class RewardConfig:
             near-floor slice, z up to ~0.7 m, that InternData-N1's point clouds cover).
         progress_normalised: divide the progress term by d_init (not the paper's form).
         dock_distance: "geodesic" (default, see module docstring) or "euclidean".
+        collision_mode: "penalty" (default, Table I literal: the whole path is scored and a
+            collision costs lambda_col) or "terminal" (the path ends at its last waypoint
+            before the first collision and a colliding path never docks; see module docstring).
     """
 
     lambda_col: float = 10.0
@@ -83,6 +99,7 @@ class RewardConfig:
     collision_height_m: float = 0.5
     progress_normalised: bool = False
     dock_distance: str = "geodesic"
+    collision_mode: str = "penalty"
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -93,6 +110,9 @@ class RewardConfig:
             elif f.name == "dock_distance":
                 if value not in _DOCK_DISTANCES:
                     raise ValueError(f"dock_distance must be one of {_DOCK_DISTANCES}, got {value!r}")
+            elif f.name == "collision_mode":
+                if value not in _COLLISION_MODES:
+                    raise ValueError(f"collision_mode must be one of {_COLLISION_MODES}, got {value!r}")
             elif isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{f.name} must be a finite number, got {value!r}")
             elif f.name.startswith("lambda_") or f.name == "dock_sharpness":
@@ -141,6 +161,12 @@ def densify(paths_xy: Tensor, start_xy: Tensor, step_m: float) -> Tensor:
     Returns:
         (B, N, M, 2) world metres, paths_xy's dtype.
     """
+    return _densify(paths_xy, start_xy, step_m)[0]
+
+
+def _densify(paths_xy: Tensor, start_xy: Tensor, step_m: float) -> tuple[Tensor, Tensor, Tensor]:
+    """``densify``'s points (B, N, M, 2), their arc lengths (B, N, M) and the waypoints' arc
+    lengths (B, N, H + 1), start first (0)."""
     if not (math.isfinite(step_m) and step_m > 0):
         raise ValueError(f"step_m must be a positive finite number, got {step_m!r}")
     poly = _with_start(paths_xy, start_xy)  # (B, N, H+1, 2)
@@ -163,7 +189,7 @@ def densify(paths_xy: Tensor, start_xy: Tensor, step_m: float) -> Tensor:
     idx2 = seg_idx[..., None].expand(*seg_idx.shape, 2)
     p0 = torch.gather(poly, 2, idx2)
     d = torch.gather(seg, 2, idx2)
-    return p0 + frac[..., None] * d
+    return p0 + frac[..., None] * d, s_all, cum
 
 
 @torch.no_grad()
@@ -193,7 +219,9 @@ def compute_reward(
     Returns:
         dict of (B, N) tensors: "collision", "step", "progress", "dock", "total" (reward
         units), and the diagnostics "collided" (bool), "path_length_m", "d_final_m" (the
-        geodesic distance at the final waypoint, +inf where unreachable).
+        geodesic distance at the final waypoint, +inf where unreachable). With
+        ``collision_mode="terminal"`` a colliding path's length and final waypoint are those of
+        its part before the crash.
     """
     batch, n_paths = paths_xy.shape[:2]
     dtype, device = paths_xy.dtype, paths_xy.device
@@ -210,19 +238,30 @@ def compute_reward(
         )
 
     # Safety: any densified point closer to an obstacle than the robot radius.
-    dense = densify(paths_xy, start_xy, cfg.densify_step_m)  # (B, N, M, 2)
+    dense, s_dense, s_way = _densify(paths_xy, start_xy, cfg.densify_step_m)  # (B, N, M, 2), (B, N, M), (B, N, H+1)
     z = torch.full_like(dense[..., :1], cfg.collision_height_m)
     esdf = esdf_fn(torch.cat([dense, z], dim=-1))
     if tuple(esdf.shape) != tuple(dense.shape[:-1]):
         raise ValueError(f"esdf_fn must return shape {tuple(dense.shape[:-1])}, got {tuple(esdf.shape)}")
     # ~(d >= r) rather than d < r: a NaN ESDF counts as a collision.
-    collided = (~(esdf.to(dtype) >= cfg.robot_radius_m)).any(dim=-1)
+    hit = ~(esdf.to(dtype) >= cfg.robot_radius_m)  # (B, N, M)
+    collided = hit.any(dim=-1)
     r_col = -cfg.lambda_col * collided.to(dtype)
 
-    length_m = path_length(paths_xy, start_xy)
+    end_xy = paths_xy[:, :, -1, :]
+    if cfg.collision_mode == "terminal":
+        # The path ends at its last waypoint strictly before the first colliding point.
+        s_hit = torch.where(hit, s_dense, torch.full_like(s_dense, math.inf)).amin(dim=-1)  # (B, N), inf if free
+        n_before = (s_way[..., 1:] < s_hit[..., None]).sum(-1)  # waypoints passed before the crash, 0..H
+        poly = _with_start(paths_xy, start_xy)
+        end_xy = torch.where(collided[..., None], torch.gather(poly, 2, n_before[..., None, None].expand(
+            *n_before.shape, 1, 2))[:, :, 0], end_xy)
+        length_m = torch.where(collided, torch.gather(s_way, 2, n_before[..., None])[..., 0], s_way[..., -1])
+    else:
+        length_m = path_length(paths_xy, start_xy)
     r_step = -cfg.lambda_step * length_m / d_init[:, None]
 
-    d_final = geodesic_fn(paths_xy[:, :, -1, :])
+    d_final = geodesic_fn(end_xy)
     if tuple(d_final.shape) != (batch, n_paths):
         raise ValueError(f"geodesic_fn must return shape ({batch}, {n_paths}), got {tuple(d_final.shape)}")
     d_final = d_final.to(dtype)
@@ -236,8 +275,10 @@ def compute_reward(
     if cfg.dock_distance == "geodesic":
         d_dock = d_final_eff
     else:
-        d_dock = torch.linalg.vector_norm(paths_xy[:, :, -1, :] - goal_xy.to(paths_xy)[:, None, :], dim=-1)
+        d_dock = torch.linalg.vector_norm(end_xy - goal_xy.to(paths_xy)[:, None, :], dim=-1)
     docked = reachable & (d_dock < cfg.dock_radius_m)
+    if cfg.collision_mode == "terminal":
+        docked = docked & ~collided
     psi = torch.exp(-cfg.dock_sharpness * (d_dock / d_init[:, None]) ** 2)
     r_dock = cfg.lambda_dock * torch.where(docked, psi, torch.zeros_like(psi))
 

@@ -67,6 +67,13 @@ class TrainConfig:
     imitation_min_goal_waypoint: int = 4  # ... at least this many waypoints ahead (0.8-1 m at NavDP's speed)
     critic_weight: float = 0.1  # imitation: weight of the critic loss (NavDP's generate-then-filter)
     freeze_encoder: bool = False  # keep the observation encoder fixed (fine-tuning from few admitted scenarios)
+    # SIDP: weight of an imitation (expert) loss added to every SIDP step; 0 = the paper's Algorithm 1.
+    # Not in the paper. Self-imitation alone feeds the policy its own samples only; with the small
+    # policy this contracts the sample distribution step after step (measured: in 50 steps at lr 1e-4
+    # even uniform weights over all 16 own samples turn every path into the same straight-ahead one
+    # and the goal is ignored). An expert term anchors the distribution, as in AWR/DAPG-style fine-tuning.
+    sidp_imitation_weight: float = 0.0
+    sidp_imitation_batch: int = 8  # starts per step for that expert term
     device: str = "cpu"
     policy: dict = field(default_factory=lambda: asdict(SmallPolicyConfig()))
     sidp: dict = field(default_factory=lambda: asdict(SelfImitationConfig()))
@@ -83,6 +90,10 @@ class TrainConfig:
             raise ValueError(f"candidate_sampler must be 'ddpm' or 'ddim', got {self.candidate_sampler!r}")
         if self.ckpt_every < 1 or self.log_every < 1:
             raise ValueError("ckpt_every and log_every must be >= 1")
+        if not (math.isfinite(self.sidp_imitation_weight) and self.sidp_imitation_weight >= 0):
+            raise ValueError(f"sidp_imitation_weight must be a finite number >= 0, got {self.sidp_imitation_weight!r}")
+        if self.sidp_imitation_batch < 1:
+            raise ValueError(f"sidp_imitation_batch must be >= 1, got {self.sidp_imitation_batch}")
         # Validate the nested configs now (tau <= 0, k > N, ...), not at the first step.
         SelfImitationConfig(**self.sidp)
         RewardConfig(**self.reward)
@@ -385,6 +396,14 @@ class Trainer:
                     scen = self._sidp_batch()
                     stats = self.sidp_step(scen)
                     ids = [f"{s.scene_id}/start{s.start_id}/goal{s.goal_id}" for s in scen]
+                    if cfg.sidp_imitation_weight > 0:
+                        pick = self.np_rng.integers(0, len(self._starts), cfg.sidp_imitation_batch)
+                        keys = [self._starts[i] for i in pick]
+                        im = self.imitation_step(keys)
+                        stats["loss/sidp"] = stats["loss"].item()
+                        stats["loss/imitation"] = im["loss"].item()  # eps + critic_weight * critic
+                        stats["loss"] = stats["loss"] + cfg.sidp_imitation_weight * im["loss"]
+                        ids += [f"{s}/start{i}" for s, i in keys]
                 else:
                     pick = self.np_rng.integers(0, len(self._starts), cfg.batch_size)
                     keys = [self._starts[i] for i in pick]

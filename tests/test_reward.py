@@ -249,6 +249,65 @@ def test_input_and_config_refusals():
         (dict(densify_step_m=math.nan), r"densify_step_m must be a finite number, got nan"),
         (dict(dock_distance="manhattan"), r"dock_distance must be one of .* got 'manhattan'"),
         (dict(progress_normalised=1), r"progress_normalised must be a bool, got 1"),
+        (dict(collision_mode="ignore"), r"collision_mode must be one of .* got 'ignore'"),
     ]:
         with pytest.raises(ValueError, match=pattern):
             RewardConfig(**kwargs)
+
+
+TERMINAL = RewardConfig(collision_mode="terminal")
+
+
+def test_literal_reward_prefers_cutting_through_a_wall():
+    """Table I literal (the default): a path through the wall to the goal outscores a safe path
+    that stops 2 m short. This is what made SIDP's targets collide; the default stays literal."""
+    through = one([(1.0, 0), (2.0, 0), (3.0, 0), (4.0, 0)], goal=(4.0, 0.0))
+    safe_short = one([(1.0, 0), (2.0, 0)], goal=(4.0, 0.0))
+    assert through["collided"] and not safe_short["collided"]
+    assert through["total"] > safe_short["total"]
+
+
+def test_terminal_collision_mode_scores_the_path_up_to_the_crash():
+    # Wall at x >= 3, radius 0.25: the first colliding point is at x = 2.75, so the path ends at
+    # its last waypoint before that, (2, 0): 2 m long, 2 m from the goal, no docking.
+    r = one([(1.0, 0), (2.0, 0), (3.0, 0), (4.0, 0)], goal=(4.0, 0.0), cfg=TERMINAL)
+    assert r["collided"] and r["collision"] == -10.0
+    assert r["path_length_m"] == pytest.approx(2.0, abs=REWARD_ATOL)
+    assert r["d_final_m"] == pytest.approx(2.0, abs=REWARD_ATOL)
+    assert r["step"] == pytest.approx(-0.5 * 2.0 / 4.0, abs=REWARD_ATOL)
+    assert r["progress"] == pytest.approx(5.0 * 2.0, abs=REWARD_ATOL)
+    assert r["dock"] == 0.0
+    assert r["total"] == pytest.approx(-10.0 - 0.25 + 10.0, abs=REWARD_ATOL)
+    # Exactly lambda_col below the collision-free path that stops where it crashed.
+    safe = one([(1.0, 0), (2.0, 0)], goal=(4.0, 0.0), cfg=TERMINAL)
+    assert not safe["collided"]
+    assert r["total"] == pytest.approx(safe["total"] - 10.0, abs=REWARD_ATOL)
+    # ... so the safe path that stops short now wins, unlike the literal reward.
+    assert safe["total"] > r["total"]
+    # A first segment that collides ends the path at the start: no progress, no length.
+    r0 = one([(3.0, 0), (4.0, 0)], goal=(4.0, 0.0), cfg=TERMINAL)
+    assert r0["path_length_m"] == 0.0 and r0["progress"] == pytest.approx(0.0, abs=REWARD_ATOL) and r0["dock"] == 0.0
+    # A colliding path never docks, even when its pre-crash end is near the goal.
+    # Pillar at (1.6, 0), radius 0.1: points with x > 1.25 collide; the last waypoint before the
+    # crash, (1.1, 0), is 0.1 m from the goal.
+    near = one([(0.5, 0), (1.0, 0), (1.1, 0.0), (2.0, 0.0)], goal=(1.2, 0.0), esdf=pillar_esdf((1.6, 0.0), 0.1), cfg=TERMINAL)
+    assert near["collided"] and near["d_final_m"] == pytest.approx(0.1, abs=REWARD_ATOL) and near["dock"] == 0.0
+
+
+def test_terminal_mode_leaves_collision_free_paths_unchanged():
+    gen = torch.Generator().manual_seed(0)
+    scale = torch.linspace(0.3, 1.5, 8)[None, :, None, None]
+    paths = torch.cumsum(torch.rand(2, 8, 24, 2, generator=gen) * 0.1 * scale, dim=2)
+    start = torch.zeros(2, 2)
+    goal = torch.tensor([[2.0, 1.0], [1.0, 2.5]])
+    d_init = torch.linalg.vector_norm(goal, dim=-1)
+    esdf = lambda p: 1.5 - p[..., 0]  # noqa: E731  (a wall at x >= 1.5 m)
+    a = compute_reward(paths, start, goal, d_init, esdf, euclid_geodesic(goal), CFG)
+    b = compute_reward(paths, start, goal, d_init, esdf, euclid_geodesic(goal), TERMINAL)
+    free = ~a["collided"]
+    assert free.any() and (~free).any()
+    for k in ("total", "step", "progress", "dock", "path_length_m", "d_final_m"):
+        assert torch.allclose(a[k][free], b[k][free]), k
+    assert torch.equal(a["collided"], b["collided"])
+    assert bool((b["path_length_m"][~free] < a["path_length_m"][~free] + 1e-6).all())
+    assert bool((b["dock"][~free] == 0).all())

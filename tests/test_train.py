@@ -171,3 +171,24 @@ def test_freeze_encoder_keeps_it_fixed(store_maps, tmp_path):
     tr.run()
     assert all(torch.equal(a, b) for a, b in zip(before, tr.model.encoder_parameters()))
     assert not torch.equal(head, tr.model.action_out.weight)
+
+
+def test_sidp_imitation_anchor_adds_the_expert_loss(store_maps, tmp_path):
+    from sidp_train.train import Trainer
+
+    out = tmp_path / "il"
+    tr = Trainer(cfg(store_maps, out, steps=1, sidp_imitation_weight=0.5, sidp_imitation_batch=2), progress=False)
+    calls = []
+    orig = tr.imitation_step
+    tr.imitation_step = lambda keys: (calls.append(keys), orig(keys))[1]
+    tr.run()
+    row = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+    assert len(calls) == 1 and len(calls[0]) == 2
+    assert row["loss/imitation"] > 0
+    assert row["loss"] == pytest.approx(row["loss/sidp"] + 0.5 * row["loss/imitation"], rel=1e-5)
+    # The paper's Algorithm 1 (weight 0) never touches the expert paths.
+    tr0 = Trainer(cfg(store_maps, tmp_path / "p", steps=1), progress=False)
+    tr0.imitation_step = lambda keys: pytest.fail("weight 0 must not use expert labels")
+    tr0.run()
+    with pytest.raises(ValueError, match="sidp_imitation_weight"):
+        cfg(store_maps, tmp_path, sidp_imitation_weight=-1.0)

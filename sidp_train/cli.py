@@ -75,10 +75,16 @@ def run(
     device: str = typer.Option("cpu", help="torch device (cuda under torchrun uses LOCAL_RANK)."),
     no_resume: bool = typer.Option(False, help="Ignore checkpoints already in --out."),
     freeze_encoder: bool = typer.Option(False, help="Keep the observation encoder fixed (train the decoder only)."),
+    collision_mode: str = typer.Option("penalty", help="Reward: penalty (Table I literal) or terminal (a path is scored "
+                                       "up to its crash and never docks; see sidp_train/reward.py)."),
+    sidp_imitation_weight: float = typer.Option(0.0, help="Weight of an expert (imitation) loss added to every SIDP "
+                                                "step, against the self-imitation contraction; 0 = the paper."),
+    sidp_imitation_batch: int = typer.Option(8, help="Starts per step for that expert loss."),
 ):
     """Train: imitation pre-training or SIDP fine-tuning (torchrun --nproc_per_node G for several GPUs)."""
     import os
 
+    from sidp_train.reward import RewardConfig
     from sidp_train.selfimitation import SelfImitationConfig
     from sidp_train.train import TrainConfig, train
 
@@ -91,7 +97,8 @@ def run(
     cfg = TrainConfig(store=str(store), out_dir=str(out), mode=mode, steps=steps, batch_size=batch_size, lr=lr, seed=seed,
                       init_checkpoint=str(init_checkpoint) if init_checkpoint else None, scenes=tuple(scene or ()),
                       sidp=asdict(sidp), ckpt_every=ckpt_every, device=device, resume=not no_resume,
-                      freeze_encoder=freeze_encoder)
+                      freeze_encoder=freeze_encoder, sidp_imitation_weight=sidp_imitation_weight,
+                      sidp_imitation_batch=sidp_imitation_batch, reward=asdict(RewardConfig(collision_mode=collision_mode)))
     last = train(cfg)
     out.mkdir(parents=True, exist_ok=True)
     shown = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in last.items()}

@@ -122,6 +122,26 @@ def test_store_without_goals_is_named(store_v05, tmp_path):
         train(cfg(dst, tmp_path / "y", scenes=("synth_d435i__scene_0000",)), progress=False)
 
 
+def test_cli_run_passes_reward_and_anchor_options(store_maps, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from sidp_train.cli import app
+
+    out = tmp_path / "s"
+    args = ["run", "--store", str(store_maps), "--out", str(out), "--mode", "sidp", "--steps", "1", "--batch-size", "2",
+            "--n-candidates", "4", "--top-k", "2", "--collision-mode", "terminal", "--sidp-imitation-weight", "0.5",
+            "--sidp-imitation-batch", "2"]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    written = json.loads((out / "config.json").read_text())
+    assert written["reward"]["collision_mode"] == "terminal"
+    assert written["sidp_imitation_weight"] == 0.5 and written["sidp_imitation_batch"] == 2
+    r = CliRunner().invoke(app, args[:-6] + ["--collision-mode", "sometimes", "--out", str(tmp_path / "bad")])
+    assert r.exit_code != 0 and "collision_mode" in r.output and "Traceback" not in r.output
+
+
 def test_eval_and_plan(store_maps, tmp_path):
     from typer.testing import CliRunner
 

@@ -12,6 +12,7 @@ machine pays the compilation (a few seconds).
 from __future__ import annotations
 
 import math
+import os
 import threading
 
 import numba
@@ -23,7 +24,9 @@ from numba import njit, prange
 # OpenMP aborts there), and it does not try the system TBB (which warns when it is older than
 # numba wants, as Debian's is). It is not safe for concurrent launches, so every launch holds
 # _LAUNCH (the kernels are short; threads calling esdf_from_mesh take turns only inside them).
-numba.config.THREADING_LAYER = "workqueue"
+# NUMBA_THREADING_LAYER in the environment, if set, wins.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
 _LAUNCH = threading.Lock()
 
 @njit(cache=True, inline="always")

@@ -72,15 +72,20 @@ def main() -> None:
     model = tr.model.eval()
     scen = tr._sidp_batch()[:1]
     rgb, depth, goal, no_goal = tr._policy_inputs(scen)
-    res = {}
-    for name, pc in (("ddim5", PlanConfig(method="ddim", ddim_steps=5)), ("navdp", PlanConfig(method="navdp"))):
+    methods = (("ddim5", PlanConfig(method="ddim", ddim_steps=5)), ("navdp", PlanConfig(method="navdp")))
+    for _, pc in methods:  # warm-up
         for _ in range(3):
             plan(model, rgb, depth, goal, no_goal, pc)
-        t = time.perf_counter()
-        n = 30
-        for _ in range(n):
-            plan(model, rgb, depth, goal, no_goal, pc)
-        res[name] = (time.perf_counter() - t) / n
+    # Interleaved rounds, best round per method: a shared machine's load shifts during the run,
+    # and timing one method after the other would charge a load spike to one of them only.
+    res = {name: float("inf") for name, _ in methods}
+    for _ in range(6):
+        for name, pc in methods:
+            t = time.perf_counter()
+            n = 10
+            for _ in range(n):
+                plan(model, rgb, depth, goal, no_goal, pc)
+            res[name] = min(res[name], (time.perf_counter() - t) / n)
     print(f"inference, one observation: DDIM 5 steps x 1 sample {res['ddim5'] * 1e3:.1f} ms; DDPM 10 steps x 16 samples + critic "
           f"{res['navdp'] * 1e3:.1f} ms; speed-up {res['navdp'] / res['ddim5']:.2f}x (paper, Jetson: 2.48x)")
 

@@ -13,12 +13,33 @@ deviations that the synthetic benchmark needs are options: ``--collision-mode te
 (an expert-loss anchor against the self-imitation contraction, sidp_train/train.py).
 ``--eval-episodes 1000`` evaluates every held-out goal within 4.5 m (901 with the defaults);
 the default 150 gives SR to +-0.02 (one standard error), too coarse to compare policies.
+``--control`` also trains and evaluates imitation continued from the same checkpoint for the
+same steps, lr schedule, seed and expert batch (``--sidp-imitation-batch``) as SIDP's anchor, so
+that the gain SIDP owes to its self-imitation term, not to the extra expert steps, is visible.
+
+Measured (2-core CPU, one thread per run; 6 train + 2 held-out scenes, 901 held-out goals x
+eval seeds 0 and 1, DDIM 5; mean +- SE over SIDP seeds 0, 1, 2)::
+
+    python benchmarks/bench_learning.py --work /tmp/learn --imitation-steps 1200 --sidp-steps 300 \
+        --sidp-lr 5e-5 --collision-mode terminal --sidp-imitation-weight 1.0 --sidp-imitation-batch 16 \
+        --tau-max 8 --n-candidates 32 --eval-episodes 1000 --eval-seeds 0 1 --control --threads 1 --seed S
+
+    imitation (1200 steps)          SR 0.051          SPL 0.047  CR 0.651  DTG 1.13  EA 2.39
+    SIDP, 300 steps                 SR 0.095 +- 0.006 SPL 0.090  CR 0.655  DTG 0.97  EA 1.80
+    control (imitation continued)   SR 0.055 +- 0.004 SPL 0.051  CR 0.621  DTG 1.14  EA 2.08
+
+SIDP - control: +0.040 +- 0.010 SR (ahead on 3/3 seeds; lr 1e-4: +0.039 +- 0.013, 3/3). About
+19 min per seed (SIDP 11 min, control 1 min, evaluation of 13 checkpoints 6 min) with two runs
+in parallel; imitation 1200 steps ~6 min once. The gain needs 250-300 steps (at 150 it is within
+noise); the collision rate does not fall and the spread of the samples (EA) narrows. With the
+paper-literal defaults SIDP did not beat imitation here (SR 0.047 vs 0.053 at 150 steps).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 import warnings
 from dataclasses import asdict
@@ -83,6 +104,10 @@ def main() -> None:
     ap.add_argument("--reuse-imitation", action="store_true", help="keep an imitation run already in --work")
     ap.add_argument("--freeze-encoder", action="store_true", help="SIDP fine-tunes the decoder only")
     ap.add_argument("--seed", type=int, default=0, help="SIDP run seed")
+    ap.add_argument("--control", action="store_true",
+                    help="also continue imitation from the same checkpoint for --sidp-steps steps with --sidp-lr, "
+                         "--sidp-warmup, --seed and batch --sidp-imitation-batch (SIDP's expert anchor without its "
+                         "self-imitation term); run folder <tag>_control, printed as a third row")
     args = ap.parse_args()
 
     import shutil
@@ -129,6 +154,18 @@ def main() -> None:
     t_si = time.perf_counter() - t
     si_ck = latest_checkpoint(si_dir)
 
+    t_ctl, ctl_dir, ctl_ck = None, None, None
+    if args.control:
+        ctl_dir = args.work / "runs" / f"{tag}_control"
+        t = time.perf_counter()
+        shutil.rmtree(ctl_dir, ignore_errors=True)
+        train(TrainConfig(store=str(train_store), out_dir=str(ctl_dir), mode="imitation", steps=args.sidp_steps,
+                          batch_size=args.sidp_imitation_batch, lr=args.sidp_lr, warmup_steps=args.sidp_warmup,
+                          ckpt_every=50, init_checkpoint=str(im_ck), seed=args.seed, freeze_encoder=args.freeze_encoder,
+                          reward=asdict(reward)), progress=False)
+        t_ctl = time.perf_counter() - t
+        ctl_ck = latest_checkpoint(ctl_dir)
+
     def run_eval(ck) -> dict:
         t = time.perf_counter()
         per = [evaluate(EvalConfig(store=str(test_store), checkpoint=str(ck), max_episodes=args.eval_episodes, rsr=False,
@@ -145,18 +182,29 @@ def main() -> None:
         ckpts += [(f"SIDP step {c.stem[5:].lstrip('0')}", c) for c in sorted((si_dir / "checkpoints").glob("step_*.pt"))
                   if c != si_ck]
     ckpts.append(("SIDP fine-tuned", si_ck))
+    if args.control:
+        if args.eval_every_checkpoint:
+            ckpts += [(f"control step {c.stem[5:].lstrip('0')}", c) for c in sorted((ctl_dir / "checkpoints").glob("step_*.pt"))
+                      if c != ctl_ck]
+        ckpts.append(("control (imitation cont.)", ctl_ck))
     for name, ck in ckpts:
         rows[name] = run_eval(ck)
-    print(f"training: imitation {args.imitation_steps} steps in {t_im:.0f} s; SIDP {args.sidp_steps} steps in {t_si:.0f} s")
+    print(f"training: imitation {args.imitation_steps} steps in {t_im:.0f} s; SIDP {args.sidp_steps} steps in {t_si:.0f} s"
+          + (f"; control {args.sidp_steps} steps in {t_ctl:.0f} s" if args.control else ""))
     r0 = rows["imitation (NavDP-style)"]
     print(f"{'policy':26s} {'SR':>6s} {'SPL':>6s} {'CR':>6s} {'DTG':>6s} {'EA':>6s}  "
           f"(held-out, {r0['episodes']} episodes x {len(args.eval_seeds)} seeds, DDIM 5)")
     for name, r in rows.items():
         print(f"{name:26s} {r['SR']:6.3f} {r['SPL']:6.3f} {r['CR']:6.3f} {r['DTG']:6.2f} {r['EA']:6.2f}")
     out = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-           "seconds": {"data": t_data, "imitation": t_im, "sidp": t_si}, "rows": rows}
+           "seconds": {"data": t_data, "imitation": t_im, "sidp": t_si, **({"control": t_ctl} if args.control else {})},
+           "rows": rows}
     (args.work / f"learning_{tag}.json").write_text(json.dumps(out, indent=2))
-    (args.work / "learning.json").write_text(json.dumps(rows, indent=2))
+    # learning.json holds the latest run's rows; runs in parallel (distinct --sidp-tag) each
+    # keep their own learning_<tag>.json, and the rename keeps learning.json whole.
+    tmp = args.work / f".learning.json.{os.getpid()}"
+    tmp.write_text(json.dumps(rows, indent=2))
+    os.replace(tmp, args.work / "learning.json")
 
 
 if __name__ == "__main__":

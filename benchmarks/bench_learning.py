@@ -30,9 +30,10 @@ eval seeds 0 and 1, DDIM 5; mean +- SE over SIDP seeds 0, 1, 2)::
 
 SIDP - control: +0.040 +- 0.010 SR (ahead on 3/3 seeds; lr 1e-4: +0.039 +- 0.013, 3/3). About
 19 min per seed (SIDP 11 min, control 1 min, evaluation of 13 checkpoints 6 min) with two runs
-in parallel; imitation 1200 steps took 20 min once (2 threads, shared machine). The gain needs 250-300 steps (at 150 it is within
-noise); the collision rate does not fall and the spread of the samples (EA) narrows. With the
-paper-literal defaults SIDP did not beat imitation here (SR 0.047 vs 0.053 at 150 steps).
+in parallel; imitation 1200 steps took 20 min once (2 threads, shared machine). The gain needs
+250-300 steps (at 150 it is within noise); the collision rate does not fall and the spread of
+the samples (EA) narrows. With the paper-literal defaults SIDP did not beat imitation here
+(SR 0.047 vs 0.053 at 150 steps).
 """
 
 from __future__ import annotations

@@ -11,6 +11,7 @@ machine pays the compilation (a few seconds).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import threading
@@ -220,19 +221,17 @@ def _open_blocks(out, s):
     return res
 
 
-def rasterise_triangles(v_idx, faces, row_spacing, along_spacing, mask, n_chunks):
-    """See ``_rasterise_triangles``; one launch at a time."""
-    with _LAUNCH:
-        return _rasterise_triangles(v_idx, faces, row_spacing, along_spacing, mask, n_chunks)
+def _one_launch_at_a_time(kernel):
+    """``kernel`` behind ``_LAUNCH`` (the work queue takes one parallel launch at a time)."""
+
+    @functools.wraps(kernel)
+    def launch(*args):
+        with _LAUNCH:
+            return kernel(*args)
+
+    return launch
 
 
-def certify_blocks(out, q_rel, d2, s, h, need, slack):
-    """See ``_certify_blocks``; one launch at a time."""
-    with _LAUNCH:
-        return _certify_blocks(out, q_rel, d2, s, h, need, slack)
-
-
-def open_blocks(out, s):
-    """See ``_open_blocks``; one launch at a time."""
-    with _LAUNCH:
-        return _open_blocks(out, s)
+rasterise_triangles = _one_launch_at_a_time(_rasterise_triangles)
+certify_blocks = _one_launch_at_a_time(_certify_blocks)
+open_blocks = _one_launch_at_a_time(_open_blocks)

@@ -750,6 +750,16 @@ def _distances(query, local: VoxelGrid, surface: np.ndarray, rasterise, grid: Vo
     return out
 
 
+def _signed_result(dist: np.ndarray, free: np.ndarray, grid: VoxelGrid, seed_source: str, stats: dict,
+                   t_distance: float, t_start: float) -> "EsdfResult":
+    """Sign ``dist`` in place (``_apply_sign``), close the timings and counts, wrap the result."""
+    _apply_sign(dist, free)
+    stats["distance_s"] = time.perf_counter() - t_distance
+    stats["n_free_voxels"] = int(np.count_nonzero(free))
+    stats["total_s"] = time.perf_counter() - t_start
+    return EsdfResult(grid=grid, esdf_m=dist, free=free, seed_source=seed_source, stats=stats)
+
+
 def _apply_sign(dist: np.ndarray, free: np.ndarray) -> None:
     """In place: dist (unsigned, float32) becomes + in free voxels and - elsewhere."""
     np.negative(dist, out=dist, where=~free)
@@ -815,11 +825,7 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
     esdf_m = _distances(query, local, surface, lambda g: _rasterise_mesh(v, f, g)[0], grid, bounds, config, stats,
                         closest=closest)
     del surface
-    _apply_sign(esdf_m, free)
-    stats["distance_s"] = time.perf_counter() - t
-    stats["n_free_voxels"] = int(np.count_nonzero(free))
-    stats["total_s"] = time.perf_counter() - t_start
-    return EsdfResult(grid=grid, esdf_m=esdf_m, free=free, seed_source=seed_source, stats=stats)
+    return _signed_result(esdf_m, free, grid, seed_source, stats, t, t_start)
 
 
 def esdf_from_points(obstacle_points_m, config: EsdfConfig, *, seeds_m: np.ndarray | None = None,
@@ -866,11 +872,7 @@ def esdf_from_points(obstacle_points_m, config: EsdfConfig, *, seeds_m: np.ndarr
     esdf_m = _distances(query, _local_grid(grid), surface, lambda g: _rasterise_points(p, g), grid, bounds,
                         dataclasses.replace(config, exact_band_voxels=band), stats)
     del surface
-    _apply_sign(esdf_m, free)
-    stats["distance_s"] = time.perf_counter() - t
-    stats["n_free_voxels"] = int(np.count_nonzero(free))
-    stats["total_s"] = time.perf_counter() - t_start
-    return EsdfResult(grid=grid, esdf_m=esdf_m, free=free, seed_source=seed_source, stats=stats)
+    return _signed_result(esdf_m, free, grid, seed_source, stats, t, t_start)
 
 
 # --------------------------------------------------------------------------------------------

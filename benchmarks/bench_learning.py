@@ -177,17 +177,18 @@ def main() -> None:
                    eval_seconds=time.perf_counter() - t)
         return res
 
-    rows = {}
-    ckpts = [("imitation (NavDP-style)", im_ck)]
-    if args.eval_every_checkpoint:
-        ckpts += [(f"SIDP step {c.stem[5:].lstrip('0')}", c) for c in sorted((si_dir / "checkpoints").glob("step_*.pt"))
-                  if c != si_ck]
-    ckpts.append(("SIDP fine-tuned", si_ck))
-    if args.control:
+    def run_rows(label: str, run_dir: Path, final, final_name: str) -> list:
+        """(name, checkpoint) rows of one run: its intermediate checkpoints if asked, then the last."""
+        rows_ = []
         if args.eval_every_checkpoint:
-            ckpts += [(f"control step {c.stem[5:].lstrip('0')}", c) for c in sorted((ctl_dir / "checkpoints").glob("step_*.pt"))
-                      if c != ctl_ck]
-        ckpts.append(("control (imitation cont.)", ctl_ck))
+            rows_ = [(f"{label} step {c.stem[5:].lstrip('0')}", c)
+                     for c in sorted((run_dir / "checkpoints").glob("step_*.pt")) if c != final]
+        return rows_ + [(final_name, final)]
+
+    rows = {}
+    ckpts = [("imitation (NavDP-style)", im_ck)] + run_rows("SIDP", si_dir, si_ck, "SIDP fine-tuned")
+    if args.control:
+        ckpts += run_rows("control", ctl_dir, ctl_ck, "control (imitation cont.)")
     for name, ck in ckpts:
         rows[name] = run_eval(ck)
     print(f"training: imitation {args.imitation_steps} steps in {t_im:.0f} s; SIDP {args.sidp_steps} steps in {t_si:.0f} s"

@@ -105,29 +105,59 @@ def _rasterise_triangles(v_idx, faces, row_spacing, along_spacing, mask, n_chunk
     return counts.sum()
 
 
+@njit(cache=True, inline="always")
+def _estimate(lo, up, h, slack):
+    """A value for a distance d known to lie in [lo, up] that is within h/2 of d if d >= h and
+    within h of d if d < h (``sidp_data.esdf``'s accuracy contract), or NaN if no value is.
+
+    Width <= h: the midpoint. Otherwise, if d may be below h (lo < h): with up < h any value
+    within h of both ends (width <= 2 h: the midpoint); with up >= h the values in
+    [up - h/2, min(lo + h, 3 h / 2)] (within h/2 of every d in [h, up] and within h of every d
+    in [lo, h)), their midpoint if that interval is not empty. ``slack``: float32 rounding of
+    the bounds (every inequality keeps that margin).
+    """
+    if up - lo <= h - slack:
+        return 0.5 * (up + lo)
+    if lo < h:
+        if up < h - slack:  # d < h even if up is rounded low by up to ``slack``
+            if up - lo <= 2.0 * h - slack:
+                return 0.5 * (up + lo)
+        else:
+            a = up - 0.5 * h
+            b = min(lo + h, 1.5 * h)
+            if a <= b - slack:
+                return 0.5 * (a + b)
+    return np.nan
+
+
 @njit(cache=True, parallel=True, nogil=True)
-def _certify_blocks(out, q_rel, d2, s, h, need, slack):
+def _certify_blocks(out, q_rel, d2, s, h, slack, centre_mask, need_centre):
     """Fill the NaN voxels of ``out`` whose distance two bounds pin to within h/2 (in place).
 
     Lattice of spacing ``s`` voxels; node (a, b, c) sits at voxel (a s, b s, c s). ``q_rel``
     (nx, ny, nz, 3) float32: closest point minus node position, metres; ``d2`` (nx, ny, nz)
-    float32 squared node distances; ``need`` (nx - 1, ny - 1, nz - 1) bool: the blocks to
-    visit (their 8 corners are queried). For voxel x in a block (weights w_c):
+    float32 squared node distances (every node queried; blocks: (nx - 1, ny - 1, nz - 1)). For
+    voxel x in a block (weights w_c):
 
     * U = min_c |x - q_c|;
     * L^2 = sum_c w_c d_c^2 - sum_c w_c |x - c|^2 (Jensen, see ``sidp_data.esdf``).
 
-    Where U - L <= h - ``slack`` the midpoint is written. Returns the number of voxels written.
+    Where the bounds allow (``_estimate``) a value is written. The voxels left open mark the
+    centre nodes of the BCC level of the same spacing that they need in ``need_centre``
+    ((nx + 1, ny + 1, nz + 1) bool, cubes -1 .. nx - 1): ``centre_mask`` (s^3,) int64 has, per
+    offset in the block, bit 0 for the block's own centre and bit 1 + 2 a (+) / 2 + 2 a (-) for
+    the neighbour along axis a (its corners are this lattice's nodes, all known). Returns the
+    number of voxels written.
     """
-    nbx = need.shape[0]
+    nbx = q_rel.shape[0] - 1
     written = np.zeros(nbx, dtype=np.int64)
     for bx in prange(nbx):
-        written[bx] = _certify_slab(out, q_rel, d2, s, h, need, slack, bx)
+        written[bx] = _certify_slab(out, q_rel, d2, s, h, slack, bx, centre_mask, need_centre)
     return written.sum()
 
 
 @njit(cache=True)
-def _certify_slab(out, q_rel, d2, s, h, need, slack, bx):
+def _certify_slab(out, q_rel, d2, s, h, slack, bx, centre_mask, need_centre):
     """``certify_blocks`` for the blocks of one x index ``bx``; returns the voxels written.
 
     Corner c = 4 cx + 2 cy + cz. The sums over corners are hoisted out of the voxel loops: the
@@ -135,7 +165,7 @@ def _certify_slab(out, q_rel, d2, s, h, need, slack, bx):
     one interpolation for L.
     """
     X, Y, Z = out.shape
-    nby, nbz = need.shape[1], need.shape[2]
+    nby, nbz = q_rel.shape[1] - 1, q_rel.shape[2] - 1
     sh = s * h
     qc = np.empty((8, 3))
     dc = np.empty(8)
@@ -148,9 +178,8 @@ def _certify_slab(out, q_rel, d2, s, h, need, slack, bx):
     n_w = 0
     for by in range(nby):
         for bz in range(nbz):
-            if not need[bx, by, bz]:
-                continue
             x0, y0, z0 = bx * s, by * s, bz * s
+            mask = 0
             for c in range(8):
                 cx, cy, cz = c >> 2, (c >> 1) & 1, c & 1
                 # Closest point relative to the block origin.
@@ -199,26 +228,272 @@ def _certify_slab(out, q_rel, d2, s, h, need, slack, bx):
                         lo2 = b0 + tz * (b1 - b0) - (eij + et[k])
                         lo = math.sqrt(lo2) if lo2 > 0.0 else 0.0
                         up = math.sqrt(u2)
-                        if up - lo <= h - slack:
-                            out[xi, yj, zk] = 0.5 * (up + lo)
+                        est = _estimate(lo, up, h, slack)
+                        if not math.isnan(est):
+                            out[xi, yj, zk] = est
                             n_w += 1
+                        else:
+                            mask |= centre_mask[(i * s + j) * s + k]
+            if mask:
+                for bit in range(7):
+                    if mask & (1 << bit):
+                        a = (bit - 1) // 2
+                        step = 0 if bit == 0 else (1 if bit % 2 == 1 else -1)
+                        need_centre[bx + 1 + (step if a == 0 else 0), by + 1 + (step if a == 1 else 0),
+                                    bz + 1 + (step if a == 2 else 0)] = True
     return n_w
 
 
+# --------------------------------------------------------------------------------------------
+# Body-centred (BCC) lattice of spacing s (``sidp_data.esdf._bcc_tables`` has the geometry): a
+# voxel's tetrahedron depends only on its offset t in its cube, so the tables give, per offset
+# and vertex, the weight, the kind (0: centre node, 1: corner node), the node index relative to
+# the cube index, x - v in metres, and E(t) = sum_v w_v |x - v|^2. Corner arrays are indexed
+# 0 .. nb, centre arrays 0 .. nb + 1 (cubes -1 .. nb).
+
+
+@njit(cache=True, inline="always")
+def _mark_need(bx, by, bz, t, tab_w, tab_kind, tab_di, need_corner, need_centre):
+    """Mark the nodes (weight > 0) of the tetrahedron of the voxel at offset ``t`` in cube
+    (bx, by, bz) of a BCC lattice (tables ``tab_*``): the next level's nodes, for a voxel this
+    level leaves open (concurrent writes only ever store True)."""
+    for v in range(4):
+        if tab_w[t, v] <= 0.0:
+            continue
+        i0, i1, i2 = bx + tab_di[t, v, 0], by + tab_di[t, v, 1], bz + tab_di[t, v, 2]
+        if tab_kind[t, v] == 0:
+            need_centre[i0, i1, i2] = True
+        else:
+            need_corner[i0, i1, i2] = True
+
+
 @njit(cache=True, parallel=True, nogil=True)
-def _open_blocks(out, s):
-    """(ceil(X / s), ceil(Y / s), ceil(Z / s)) bool: the blocks of ``s`` voxels holding a NaN."""
-    X, Y, Z = out.shape
-    nbx, nby, nbz = -(-X // s), -(-Y // s), -(-Z // s)
-    res = np.zeros((nbx, nby, nbz), dtype=np.bool_)
-    for bx in prange(nbx):
-        for xi in range(bx * s, min(X, bx * s + s)):
+def _certify_bcc(out, s, tab_w, tab_kind, tab_di, tab_e, tab_E, cq, cd2, mq, md2, h, slack, ns, n_wt, n_kind, n_di,
+                 n_need_c, n_need_m):
+    """Fill the NaN voxels of ``out`` whose BCC-tetrahedron bounds are within h (in place).
+
+    ``cq``/``cd2``: corner nodes' closest point minus node position (metres) and squared
+    distance; ``mq``/``md2``: the centre nodes'. The bounds are ``_certify_slab``'s over the
+    tetrahedron's vertices v with barycentric weights w_v: U = min_v |x - q_v|,
+    L^2 = sum_v w_v d_v^2 - E. A voxel left open marks its nodes in the BCC level of spacing
+    ``ns`` (``_mark_need``; ``ns`` 0: none). Returns the number of voxels written.
+    """
+    written = np.zeros(out.shape[0], dtype=np.int64)
+    for xi in prange(out.shape[0]):
+        written[xi] = _certify_bcc_slice(out, s, tab_w, tab_kind, tab_di, tab_e, tab_E, cq, cd2, mq, md2, h,
+                                         slack, xi, ns, n_wt, n_kind, n_di, n_need_c, n_need_m)
+    return written.sum()
+
+
+@njit(cache=True)
+def _certify_bcc_slice(out, s, tab_w, tab_kind, tab_di, tab_e, tab_E, cq, cd2, mq, md2, h, slack, xi, ns, n_wt,
+                       n_kind, n_di, n_need_c, n_need_m):
+    """``_certify_bcc`` for the voxels of x index ``xi``; returns the voxels written. Cube
+    indices and offsets along z advance by counting (no division per voxel)."""
+    _, Y, Z = out.shape
+    bx, tx = xi // s, xi % s
+    m = max(ns, 1)
+    nbx, ntx = xi // m, xi % m
+    n_w = 0
+    for yj in range(Y):
+        by, ty = yj // s, yj % s
+        nby, nty = yj // m, yj % m
+        t_xy = (tx * s + ty) * s
+        nt_xy = (ntx * m + nty) * m
+        bz, tz, nbz, ntz = 0, -1, 0, -1
+        for zk in range(Z):
+            tz += 1
+            if tz == s:
+                tz = 0
+                bz += 1
+            ntz += 1
+            if ntz == m:
+                ntz = 0
+                nbz += 1
+            if not math.isnan(out[xi, yj, zk]):
+                continue
+            t = t_xy + tz
+            u2 = np.inf
+            l2 = -tab_E[t]
+            for v in range(4):
+                w = tab_w[t, v]
+                if w <= 0.0:
+                    continue
+                i0, i1, i2 = bx + tab_di[t, v, 0], by + tab_di[t, v, 1], bz + tab_di[t, v, 2]
+                if tab_kind[t, v] == 0:
+                    q0, q1, q2, dv = mq[i0, i1, i2, 0], mq[i0, i1, i2, 1], mq[i0, i1, i2, 2], md2[i0, i1, i2]
+                else:
+                    q0, q1, q2, dv = cq[i0, i1, i2, 0], cq[i0, i1, i2, 1], cq[i0, i1, i2, 2], cd2[i0, i1, i2]
+                l2 += w * dv
+                f0 = tab_e[t, v, 0] - q0
+                f1 = tab_e[t, v, 1] - q1
+                f2 = tab_e[t, v, 2] - q2
+                u2 = min(u2, f0 * f0 + f1 * f1 + f2 * f2)
+            lo = math.sqrt(l2) if l2 > 0.0 else 0.0
+            up = math.sqrt(u2)
+            est = _estimate(lo, up, h, slack)
+            if not math.isnan(est):
+                out[xi, yj, zk] = est
+                n_w += 1
+            elif ns > 0:
+                _mark_need(nbx, nby, nbz, nt_xy + ntz, n_wt, n_kind, n_di, n_need_c, n_need_m)
+    return n_w
+
+
+@njit(cache=True, nogil=True)
+def _grown(stack, top, need):
+    """A copy of ``stack[:top]`` with room for at least ``need`` entries."""
+    out = np.empty(max(need, 2 * stack.shape[0]), dtype=stack.dtype)
+    out[:top] = stack[:top]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def flood_free(surface, seeds, from_boundary, free):
+    """Mark ``free`` (X, Y, Z) bool, all False on entry, at the non-surface voxels 6-connected to
+    a seed: the flat indices ``seeds`` (int64), and with ``from_boundary`` every non-surface
+    voxel of the grid's outer faces. A scanline fill: a popped voxel grows to its whole open run
+    along z, and each open span of the four neighbouring rows beside the run is pushed once. One
+    thread (it runs while Open3D builds its BVH on the other core; not parallel, so it needs no
+    ``_LAUNCH``). Returns the count marked.
+    """
+    X, Y, Z = surface.shape
+    sflat = surface.ravel()
+    fflat = free.ravel()
+    stack = np.empty(max(1024, seeds.shape[0] + 2 * (X * Y + Y * Z + X * Z)), dtype=np.int64)
+    top = 0
+    for i in range(seeds.shape[0]):
+        stack[top] = seeds[i]
+        top += 1
+    if from_boundary:
+        for xi in range(X):
             for yj in range(Y):
-                by = yj // s
-                for zk in range(Z):
-                    if math.isnan(out[xi, yj, zk]):
-                        res[bx, by, zk // s] = True
-    return res
+                side = xi == 0 or xi == X - 1 or yj == 0 or yj == Y - 1
+                step = 1 if side else max(Z - 1, 1)  # inner columns: only their two ends
+                for zk in range(0, Z, step):
+                    stack[top] = (xi * Y + yj) * Z + zk
+                    top += 1
+    n = 0
+    while top > 0:
+        top -= 1
+        c = stack[top]
+        if sflat[c] or fflat[c]:
+            continue
+        zk = c % Z
+        base = c - zk
+        z0 = zk
+        while z0 > 0 and not sflat[base + z0 - 1] and not fflat[base + z0 - 1]:
+            z0 -= 1
+        z1 = zk
+        while z1 < Z - 1 and not sflat[base + z1 + 1] and not fflat[base + z1 + 1]:
+            z1 += 1
+        for z in range(z0, z1 + 1):
+            fflat[base + z] = True
+        n += z1 - z0 + 1
+        row = base // Z
+        xi = row // Y
+        yj = row % Y
+        need = top + 4 * ((z1 - z0) // 2 + 1)  # the most this run can push
+        if need > stack.shape[0]:
+            stack = _grown(stack, top, need)
+        for nb in range(4):
+            if nb == 0:
+                if yj == 0:
+                    continue
+                nbase = base - Z
+            elif nb == 1:
+                if yj == Y - 1:
+                    continue
+                nbase = base + Z
+            elif nb == 2:
+                if xi == 0:
+                    continue
+                nbase = base - Y * Z
+            else:
+                if xi == X - 1:
+                    continue
+                nbase = base + Y * Z
+            inside = False
+            for z in range(z0, z1 + 1):
+                open_ = not sflat[nbase + z] and not fflat[nbase + z]
+                if open_ and not inside:
+                    stack[top] = nbase + z
+                    top += 1
+                inside = open_
+    return n
+
+
+@njit(cache=True, nogil=True)
+def node_positions(need_corner, known_corner, need_centre, s):
+    """The BCC nodes to query: corners needed and not known, then centres needed. Returns their
+    flat indices in their arrays and (N, 3) int64 voxel positions (corner index i: i s; centre
+    index m: (m - 1) s + s/2). Marks the corners known."""
+    hs = s // 2
+    nc = 0
+    for c in range(need_corner.size):
+        if need_corner.flat[c] and not known_corner.flat[c]:
+            nc += 1
+    nm = 0
+    for c in range(need_centre.size):
+        if need_centre.flat[c]:
+            nm += 1
+    flat_c = np.empty(nc, dtype=np.int64)
+    flat_m = np.empty(nm, dtype=np.int64)
+    pos = np.empty((nc + nm, 3), dtype=np.int64)
+    _, cy, cz = need_corner.shape
+    k = 0
+    for c in range(need_corner.size):
+        if need_corner.flat[c] and not known_corner.flat[c]:
+            known_corner.flat[c] = True
+            flat_c[k] = c
+            pos[k, 0] = (c // (cy * cz)) * s
+            pos[k, 1] = ((c // cz) % cy) * s
+            pos[k, 2] = (c % cz) * s
+            k += 1
+    _, my, mz = need_centre.shape
+    j = 0
+    for c in range(need_centre.size):
+        if need_centre.flat[c]:
+            flat_m[j] = c
+            pos[k, 0] = (c // (my * mz) - 1) * s + hs
+            pos[k, 1] = ((c // mz) % my - 1) * s + hs
+            pos[k, 2] = (c % mz - 1) * s + hs
+            j += 1
+            k += 1
+    return flat_c, flat_m, pos
+
+
+@njit(cache=True, nogil=True)
+def scatter_nodes(flat_c, flat_m, rel, dd, cq, cd2, mq, md2):
+    """Write the query results ``rel`` (N, 3), ``dd`` (N,) of ``node_positions``' nodes into the
+    corner arrays ``cq`` (.., 3) / ``cd2`` and the centre arrays ``mq`` / ``md2``."""
+    cqf = cq.reshape(-1, 3)
+    mqf = mq.reshape(-1, 3)
+    nc = flat_c.shape[0]
+    for k in range(nc):
+        c = flat_c[k]
+        cqf[c, 0], cqf[c, 1], cqf[c, 2] = rel[k, 0], rel[k, 1], rel[k, 2]
+        cd2.flat[c] = dd[k]
+    for j in range(flat_m.shape[0]):
+        c = flat_m[j]
+        mqf[c, 0], mqf[c, 1], mqf[c, 2] = rel[nc + j, 0], rel[nc + j, 1], rel[nc + j, 2]
+        md2.flat[c] = dd[nc + j]
+
+
+@njit(cache=True, nogil=True)
+def nan_indices(flat):
+    """The indices of the NaN entries of the 1-D array ``flat``, ascending."""
+    n = 0
+    for i in range(flat.shape[0]):
+        if math.isnan(flat[i]):
+            n += 1
+    out = np.empty(n, dtype=np.int64)
+    n = 0
+    for i in range(flat.shape[0]):
+        if math.isnan(flat[i]):
+            out[n] = i
+            n += 1
+    return out
 
 
 def _one_launch_at_a_time(kernel):
@@ -234,4 +509,4 @@ def _one_launch_at_a_time(kernel):
 
 rasterise_triangles = _one_launch_at_a_time(_rasterise_triangles)
 certify_blocks = _one_launch_at_a_time(_certify_blocks)
-open_blocks = _one_launch_at_a_time(_open_blocks)
+certify_bcc = _one_launch_at_a_time(_certify_bcc)

@@ -23,25 +23,31 @@ Method (``esdf_from_mesh``), chosen by measurement (``benchmarks/bench_esdf.py``
    sign is right at voxel centres, not only one voxel away from the surface. Everything not
    reached counts as occupied.
 3. **Distances.** By default (``EsdfConfig.distance_method="certified"``) every voxel gets a
-   value proven within h/2 of the exact unsigned distance, by bounds from exact closest points
-   (Open3D ``compute_closest_points``, relative to the grid origin for float32 precision) at
-   the nodes of a 4-voxel lattice, then of a 2-voxel lattice in the blocks still open: for x in
-   a block with corners c, trilinear weights w_c, node distances d_c and closest points q_c,
-   U = min_c |x - q_c| >= d (the q_c lie on the surface) and L^2 = sum_c w_c d_c^2 -
-   sum_c w_c |x - c|^2 <= d^2 (d^2 = |x|^2 - f with f(x) = max_q 2 x.q - |q|^2 convex: Jensen).
-   Where U - L <= h the midpoint is written. Voxels holding a surface sample need no query at
-   all: their centre is within sqrt(3)/2 h of that sample, so sqrt(3)/4 h is within 0.433 h.
-   The 2-voxel lattice reuses the 4-voxel lattice's nodes; the other voxels (near the surface,
-   ~4 % of the benchmark room) get exact queries. The rasterisation and bound loops are compiled
-   (``sidp_data._esdf_kernels``, numba). Measured on the benchmark room (2.4 M voxels inside the
-   room, 109k faces, 2 cores): max error 0.500 voxel, p99 0.41 at d >= h; 5.1x Open3D
-   ``compute_signed_distance`` (4.2x on the 4.3 M-voxel grid around the mesh), 7.6 M voxels/s,
-   13 B/voxel tracemalloc. The issue's 10 M voxels/s is NOT met: Open3D closest-point queries
-   at ~0.5 us each (42k nodes at 4 voxels, 185k at 2 voxels, 87k voxels) take 0.16 s and its
-   BVH build 0.05 s of the 0.32 s. The 2-voxel lattice is what the bounds need within ~6
-   voxels of a plane (both bounds are off by about (lattice spacing)^2 / distance there), so
-   the query count has a floor near 10 % of the voxels. On the grid around the mesh, faces lie
-   on voxel centres, and the layer of voxels exactly one voxel from them needs exact queries.
+   value proven within h/2 of the exact unsigned distance d wherever d >= h (the issue's
+   contract), and within h nearer than that, by bounds from exact closest points (Open3D
+   ``compute_closest_points``, relative to the grid origin for float32 precision) at lattice
+   nodes. For x in a cell of nodes v with barycentric (or trilinear) weights w_v, node
+   distances d_v and closest points q_v: U = min_v |x - q_v| >= d (the q_v lie on the surface)
+   and L^2 = sum_v w_v d_v^2 - sum_v w_v |x - v|^2 <= d^2 (d^2 = |x|^2 - f with
+   f(x) = max_q 2 x.q - |q|^2 convex: Jensen). Where U - L <= h the midpoint is written; where
+   d may be below h a value within h/2 of every d >= h in [L, U] and within h of the rest is
+   written when one exists (``_esdf_kernels._estimate``). Lattices, coarse to fine: a cubic one
+   of 4 voxels (all nodes), then body-centred (BCC: cube corners and centres, the Delaunay
+   tetrahedra) ones of 4 and 2 voxels, querying only the nodes of cells that hold an open voxel
+   and reusing the coarser nodes. At the same node count the BCC lattice is nearer every voxel
+   (covering radius 0.70 against 0.87 of the cubic spacing): on the benchmark room it needs 15 %
+   fewer queries than cubic 4 + 2 lattices. Voxels holding a surface sample need no query: their
+   centre is within sqrt(3)/2 h of that sample, so sqrt(3)/4 h is within 0.433 h. The few voxels
+   left get exact queries. The rasterisation, flood fill and bound loops are compiled
+   (``sidp_data._esdf_kernels``, numba); the flood fill runs in a thread beside Open3D's BVH
+   build (which holds the GIL on one core). Measured on the benchmark room (2.4 M voxels inside
+   the room, 109k faces, 2 cores): 8.8 % of the voxels are queried as lattice nodes and 0.01 %
+   exactly; max error 0.500 voxel at d >= h. Open3D's closest-point queries (~0.5 us each,
+   0.12 s) and its BVH build (0.05 s) are most of the time; ``benchmarks/bench_esdf.py`` prints
+   the figures against Open3D ``compute_signed_distance``. Both bounds are off by about
+   (lattice spacing)^2 / distance near a plane, and the Jensen bound also near the medial axis,
+   so the 2-voxel lattice is needed within a few voxels of the surface: the query count has a
+   floor near 9 % of the voxels for this room.
    ``distance_method="exact"`` queries every voxel centre (~1x Open3D). Grid transforms
    were measured and miss the half-voxel contract away from the surface: the ``edt`` distance
    to the surface voxels is off by up to 0.78 voxel on the benchmark room (convex corners are
@@ -55,8 +61,10 @@ Method (``esdf_from_mesh``), chosen by measurement (``benchmarks/bench_esdf.py``
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -121,7 +129,8 @@ _RAY_OVERSHOOT = 1e-3
 _CLOSED_HIDDEN_DEPTH_VOXELS = 2.5
 # ... and a closed building hides far more than this share of its surface voxels.
 _CLOSED_HIDDEN_SURFACE_FRACTION = 0.01
-# Certified mode: node lattices (voxels between exact queries), coarse to fine.
+# Certified mode: node spacings (voxels), coarse to fine, each half the one before: a cubic
+# lattice at the first, then a body-centred (BCC) lattice at each.
 _CERT_LEVELS = (4, 2)
 # Certified mode: the value written at a voxel holding a surface sample, in voxels: the middle
 # of [0, sqrt(3)/2], the range of the distance from its centre to the surface.
@@ -221,12 +230,12 @@ class EsdfConfig:
     exact_band_voxels: float = math.inf
     """Exact distances at voxels within this many voxels of the surface, the edt estimate beyond
     (error <= EDT_FAR_FIELD_ERROR_BOUND_VOXELS). inf (default): ``distance_method`` everywhere,
-    which meets the half-voxel accuracy contract."""
+    which meets the accuracy contract (h/2 where d >= h)."""
     distance_method: str = "certified"
-    """Meshes, with ``exact_band_voxels`` inf: "certified" (default) writes the midpoint of
-    proven lower and upper bounds wherever they are within a voxel of each other (so within
-    h/2 of the exact distance) and queries the exact distance elsewhere; "exact" queries the
-    exact distance at every voxel centre (about 4x slower)."""
+    """Meshes, with ``exact_band_voxels`` inf: "certified" (default) writes a value between
+    proven lower and upper bounds wherever they pin it to within h/2 of the exact distance d
+    (within h where d < h) and queries the exact distance elsewhere; "exact" queries the exact
+    distance at every voxel centre (about 5x slower)."""
     closed_free_fraction: float = 0.01
     """Without seeds, a mesh whose boundary-reached free space covers less than this share of
     its bounding box (and hides part of its surface) looks closed: ask for a seed. 0 disables."""
@@ -410,19 +419,17 @@ def _mark_voxels(mask: np.ndarray, pts_idx: np.ndarray) -> None:
 # Free space
 
 
-def _flood_free(surface: np.ndarray, grid: VoxelGrid, seeds_m, source, stats: dict) -> tuple[np.ndarray, str]:
-    """(X, Y, Z) bool: non-surface voxels 6-connected to a seed; and the seed source."""
-    from scipy import ndimage
+def _flood_free(surface: np.ndarray, grid: VoxelGrid, seeds_m, source, stats: dict,
+                ready: threading.Event | None = None) -> tuple[np.ndarray, str]:
+    """(X, Y, Z) bool: non-surface voxels 6-connected to a seed; and the seed source.
 
-    labels, n_labels = ndimage.label(~surface, structure=ndimage.generate_binary_structure(3, 1))
+    ``ready``, if given, is set just before the (GIL-free) fill starts, for a caller that runs
+    GIL-holding work beside it."""
+    from sidp_data import _esdf_kernels as K
+
     if seeds_m is None:
         seed_source = "boundary"
-        faces_lab = [labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]]
-        keep_labels = np.unique(np.concatenate([x.ravel() for x in faces_lab]))
-        keep_labels = keep_labels[keep_labels > 0]
-        if len(keep_labels) == 0:
-            raise InputDataError(source, "the mesh covers the whole grid boundary: no free space to seed; "
-                                 "give a seed (--seed-point x,y,z) or a larger --margin-m")
+        seeds = np.zeros(0, dtype=np.int64)
     else:
         seed_source = "given"
         s = np.asarray(seeds_m, dtype=np.float64)
@@ -431,21 +438,26 @@ def _flood_free(surface: np.ndarray, grid: VoxelGrid, seeds_m, source, stats: di
         finite = np.isfinite(s).all(axis=1)
         ijk = np.rint(grid.world_to_index(np.where(finite[:, None], s, 0.0))).astype(np.int64)
         inside = finite & np.all((ijk >= 0) & (ijk < np.asarray(grid.shape)), axis=1)
-        lab = labels[ijk[inside, 0], ijk[inside, 1], ijk[inside, 2]]
+        seeds = np.ravel_multi_index(tuple(ijk[inside].T), grid.shape).astype(np.int64)
+        on_surface = surface.reshape(-1)[seeds]
         stats["seeds_given"] = int(len(s))
         stats["seeds_skipped_outside"] = int(np.count_nonzero(~inside))
-        stats["seeds_skipped_surface"] = int(np.count_nonzero(lab == 0))
-        keep_labels = np.unique(lab[lab > 0])
-        stats["seeds_used"] = int(np.count_nonzero(lab > 0))
-        if len(keep_labels) == 0:
+        stats["seeds_skipped_surface"] = int(np.count_nonzero(on_surface))
+        stats["seeds_used"] = int(np.count_nonzero(~on_surface))
+        if stats["seeds_used"] == 0:
             raise InputDataError(
                 source,
                 f"none of the {len(s)} seed points is usable ({stats['seeds_skipped_outside']} outside the grid "
                 f"or not finite, {stats['seeds_skipped_surface']} on the surface); give a point in free space",
             )
-    keep = np.zeros(n_labels + 1, dtype=bool)
-    keep[keep_labels] = True
-    return keep[labels], seed_source
+    free = np.zeros(grid.shape, dtype=bool)
+    if ready is not None:
+        ready.set()
+    n_free = K.flood_free(surface, seeds, seed_source == "boundary", free)
+    if n_free == 0:  # only boundary seeding can reach nothing: every boundary voxel is surface
+        raise InputDataError(source, "the mesh covers the whole grid boundary: no free space to seed; "
+                             "give a seed (--seed-point x,y,z) or a larger --margin-m")
+    return free, seed_source
 
 
 def _check_not_closed(free: np.ndarray, surface: np.ndarray, grid: VoxelGrid, bounds_m: np.ndarray,
@@ -476,10 +488,11 @@ def _check_not_closed(free: np.ndarray, surface: np.ndarray, grid: VoxelGrid, bo
 
 
 def _free_space(surface: np.ndarray, grid: VoxelGrid, seeds_m, bounds_m: np.ndarray, config: EsdfConfig, source,
-                stats: dict, what: str) -> tuple[np.ndarray, str]:
-    """Flood fill from the seeds (or the boundary), refusing a closed source seeded from outside."""
+                stats: dict, what: str, ready: threading.Event | None = None) -> tuple[np.ndarray, str]:
+    """Flood fill from the seeds (or the boundary), refusing a closed source seeded from outside.
+    ``ready``: see ``_flood_free``."""
     t = time.perf_counter()
-    free, seed_source = _flood_free(surface, grid, seeds_m, source, stats)
+    free, seed_source = _flood_free(surface, grid, seeds_m, source, stats, ready)
     if seed_source == "boundary" and config.closed_free_fraction > 0:
         _check_not_closed(free, surface, grid, bounds_m, config, source, stats, what)
     stats["flood_s"] = time.perf_counter() - t
@@ -576,15 +589,20 @@ def _exact_distance_all(unsigned_query, grid: VoxelGrid) -> tuple[np.ndarray, in
     return out, grid.n_voxels
 
 
-def _certified_level(closest, shape: tuple, h: float, s: int, out: np.ndarray, need: np.ndarray | None,
-                     stats: dict, coarser: tuple | None = None) -> tuple:
-    """Fill the NaN voxels of ``out`` whose distance two bounds pin to within h/2.
+def _query_nodes(closest, pos_vox: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Closest points at lattice nodes ``pos_vox`` (N, 3) int, in voxels relative to the grid
+    origin: (N, 3) float32 closest point minus node position (metres) and (N,) its squared norm."""
+    pts = (pos_vox * h).astype(np.float32)
+    rel = closest(pts) - pts
+    return rel, np.einsum("ij,ij->i", rel, rel)
 
-    Exact closest points ``q_c`` are queried at the nodes of a lattice of spacing ``s`` voxels
-    (``need``: per-block mask of the blocks worth querying, None = all). ``coarser``: the
-    ``(s, q, d2)`` returned by a fully queried level whose spacing is a multiple of ``s``: its
-    nodes are nodes of this level too and are copied, not queried again. Returns ``(s, q, d2)``.
-    For a voxel x in a block with corners c (trilinear weights w_c):
+
+def _certified_cubic(closest, shape: tuple, h: float, s: int, out: np.ndarray, stats: dict,
+                     need_centre: np.ndarray) -> tuple:
+    """Fill the NaN voxels of ``out`` whose distance the bounds of a cubic lattice pin down.
+
+    Exact closest points ``q_c`` are queried at every node of the lattice of spacing ``s``
+    voxels. For a voxel x in a block with corners c (trilinear weights w_c):
 
     * upper bound U = min_c |x - q_c| (every q_c lies on the surface);
     * lower bound L = sqrt(sum_c w_c d_c^2 - sum_c w_c |x - c|^2): d^2(x) = |x|^2 - f(x) with
@@ -592,49 +610,166 @@ def _certified_level(closest, shape: tuple, h: float, s: int, out: np.ndarray, n
       sum_c w_c |c|^2 - |x|^2 = sum_c w_c |x - c|^2 =: E(x).
 
     Where U - L <= h the midpoint is within h/2 of the exact distance, and is written to ``out``
-    (``_esdf_kernels.certify_blocks``).
+    (``_esdf_kernels.certify_blocks``; nearer than h to the surface, ``_estimate``'s wider rule). Any convex combination of nodes gives such bounds; the
+    finer levels use the BCC tetrahedra (``_certified_bcc``). ``need_centre``: the centre nodes
+    of the BCC level of spacing ``s`` (cubes -1 .. nb, as ``_next_level``'s) that the voxels left
+    open need, marked here. Returns the nodes' ``(q, d2)``.
     """
     from sidp_data import _esdf_kernels as K
 
     nb = [-(-n // s) for n in shape]  # blocks cover voxels [0, nb * s)
     nn = [b + 1 for b in nb]
-    if need is None:
-        need = np.ones(nb, dtype=bool)
-        node_need = np.ones(nn, dtype=bool)
-    else:
-        node_need = np.zeros(nn, dtype=bool)
-        for cx in (0, 1):
-            for cy in (0, 1):
-                for cz in (0, 1):
-                    node_need[cx : cx + nb[0], cy : cy + nb[1], cz : cz + nb[2]] |= need
-    # Closest point minus node position, metres relative to the grid origin (float32 precision).
-    q = np.full(nn + [3], np.float32(1e18), dtype=np.float32)
+    ijk = np.indices(nn).reshape(3, -1).T
+    rel, dd = _query_nodes(closest, ijk * s, h)
+    stats["n_node_queries"] += len(ijk)
+    q = rel.reshape(nn + [3])
+    d2 = dd.reshape(nn)
+    K.certify_blocks(out, q, d2, s, float(h), _CERT_SLACK_M, _bcc_centre_masks(s, h), need_centre)
+    return q, d2
+
+
+def _finer_corners(coarse: dict, s: int, nn: list) -> dict:
+    """The corner nodes of the BCC level ``s`` that the level 2 s already knows: its corners
+    (index a -> 2 a) and its cube centres (centre index m, position (2 m - 1) s -> 2 m - 1)."""
+    q = np.zeros(nn + [3], dtype=np.float32)
     d2 = np.zeros(nn, dtype=np.float32)
-    if coarser is not None:
-        s_c, q_c, d2_c = coarser
-        k = s_c // s
-        if k * s != s_c:
-            raise ValueError(f"coarser lattice spacing {s_c} is not a multiple of {s}")
-        nk = [min(-(-n // k), m) for n, m in zip(nn, q_c.shape[:3])]  # shared nodes per axis
-        q[: nk[0] * k : k, : nk[1] * k : k, : nk[2] * k : k] = q_c[: nk[0], : nk[1], : nk[2]]
-        d2[: nk[0] * k : k, : nk[1] * k : k, : nk[2] * k : k] = d2_c[: nk[0], : nk[1], : nk[2]]
-        node_need[: nk[0] * k : k, : nk[1] * k : k, : nk[2] * k : k] = False
-    ijk = np.argwhere(node_need)
-    stats["n_node_queries"] = stats.get("n_node_queries", 0) + len(ijk)
-    if len(ijk):
-        pts = (ijk * (s * h)).astype(np.float32)
-        rel = closest(pts) - pts
-        q[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = rel  # q_c - c
-        d2[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = np.einsum("ij,ij->i", rel, rel)
-    K.certify_blocks(out, q, d2, s, float(h), need, _CERT_SLACK_M)
-    return s, q, d2
+    known = np.zeros(nn, dtype=bool)
+    for src, first in (("corner", 0), ("centre", 1)):
+        cq, cd2, ck = coarse[src + "_q"], coarse[src + "_d2"], coarse[src + "_known"]
+        # source index m covers target index 2 m - first; keep targets in [0, nn)
+        m0 = first  # the first source index with a target >= 0
+        take = [max(0, min(ck.shape[a] - m0, -(-(nn[a] - (2 * m0 - first)) // 2))) for a in range(3)]
+        sl_src = tuple(slice(m0, m0 + take[a]) for a in range(3))
+        sl_dst = tuple(slice(2 * m0 - first, 2 * m0 - first + 2 * take[a], 2) for a in range(3))
+        q[sl_dst] = cq[sl_src]
+        d2[sl_dst] = cd2[sl_src]
+        known[sl_dst] = ck[sl_src]
+    return {"corner_q": q, "corner_d2": d2, "corner_known": known}
+
+
+@functools.lru_cache(maxsize=16)
+def _bcc_tables(s: int, h: float) -> tuple:
+    """Per-offset tetrahedra of the body-centred lattice of spacing ``s`` (even) voxels.
+
+    Nodes: the cube corners (a s, b s, c s) and the cube centres (a s + s/2, ...). Its Delaunay
+    tetrahedra join two adjacent centres C, C' with an edge E0 E1 of the face they share. A voxel
+    at offset o from the centre C of its cube (o in [-s/2, s/2 - 1] per axis) lies in the one
+    picked by its axes sorted by |o| (first maximum first): the dominant axis a (the face
+    towards C', sign sa), then b (the edge, sign sb), then c (along the edge). With
+    |o_a| >= |o_b| >= |o_c| its barycentric weights are
+
+        C: 1 - (|o_a| + |o_b|) / s,   C': (|o_a| - |o_b|) / s,   E0, E1: (|o_b| -+ o_c) / s
+
+    and the vertices, relative to C: C' = s sa e_a, E0 and E1 = s/2 (sa e_a + sb e_b -+ e_c).
+
+    Returns, for the s^3 offsets t = (i s + j) s + k of a voxel in its cube and the 4 vertices:
+    weights (s^3, 4) float64; kinds (s^3, 4) int64, 0 = centre node, 1 = corner node; node
+    indices relative to the cube index (s^3, 4, 3) int64 (centre arrays are indexed cube + 1,
+    corner arrays position / s); x - v in metres (s^3, 4, 3); and E = sum_v w_v |x - v|^2 (s^3,).
+    """
+    if s < 2 or s % 2:
+        raise ValueError(f"a BCC lattice spacing must be even and >= 2, got {s}")
+    hs = s // 2
+    n = s**3
+    w = np.zeros((n, 4))
+    kind = np.zeros((n, 4), dtype=np.int64)
+    di = np.zeros((n, 4, 3), dtype=np.int64)
+    e = np.zeros((n, 4, 3))
+    for i in range(s):
+        for j in range(s):
+            for k in range(s):
+                t = (i * s + j) * s + k
+                o = np.array([i, j, k]) - hs
+                ax = sorted(range(3), key=lambda m: -abs(int(o[m])))  # stable: first maximum first
+                a, b, c = ax
+                sa = 1 if o[a] >= 0 else -1
+                sb = 1 if o[b] >= 0 else -1
+                aa, ab, oc = abs(int(o[a])), abs(int(o[b])), int(o[c])
+                verts = []
+                for wt, off, is_corner in (
+                    (1.0 - (aa + ab) / s, (0, 0, 0), 0),
+                    ((aa - ab) / s, (s * sa, 0, 0), 0),
+                    ((ab - oc) / s, (hs * sa, hs * sb, -hs), 1),
+                    ((ab + oc) / s, (hs * sa, hs * sb, hs), 1),
+                ):
+                    d = np.zeros(3, dtype=np.int64)
+                    d[a], d[b], d[c] = off
+                    verts.append((wt, d, is_corner))
+                for vtx, (wt, d, is_corner) in enumerate(verts):
+                    w[t, vtx] = wt
+                    kind[t, vtx] = is_corner
+                    di[t, vtx] = (d + hs) // s if is_corner else 1 + d // s
+                    e[t, vtx] = (o - d) * h
+    E = np.einsum("tv,tvk,tvk->t", w, e, e)
+    return w, kind, di, e, E
+
+
+@functools.lru_cache(maxsize=16)
+def _bcc_centre_masks(s: int, h: float) -> np.ndarray:
+    """(s^3,) int64: per offset in a cube, the centre nodes its BCC tetrahedron uses with weight
+    > 0 as bits (``_esdf_kernels.certify_blocks``): bit 0 the cube's own centre, bit 1 + 2 a the
+    neighbour at +1 along axis a, bit 2 + 2 a the one at -1."""
+    w, kind, di, _, _ = _bcc_tables(s, h)
+    out = np.zeros(s**3, dtype=np.int64)
+    for t in range(s**3):
+        for v in range(4):
+            if kind[t, v] != 0 or w[t, v] <= 0:
+                continue
+            off = di[t, v] - 1
+            nz = np.flatnonzero(off)
+            bit = 0 if len(nz) == 0 else 1 + 2 * int(nz[0]) + (0 if off[nz[0]] > 0 else 1)
+            out[t] |= 1 << bit
+    return out
+
+
+def _next_level(shape: tuple, h: float, s: int | None) -> tuple:
+    """The arguments by which a certify kernel marks the nodes of the BCC level ``s`` that the
+    voxels it leaves open need: ``(s, weights, kinds, indices, need_corner, need_centre)``
+    (``_bcc_tables``; corner arrays (nb + 1)^3, centre arrays (nb + 2)^3). ``s`` None: nothing
+    to mark (spacing 0 and empty arrays)."""
+    if s is None:
+        w, kind, di = np.zeros((1, 4)), np.zeros((1, 4), dtype=np.int64), np.zeros((1, 4, 3), dtype=np.int64)
+        return 0, w, kind, di, np.zeros((1, 1, 1), dtype=bool), np.zeros((1, 1, 1), dtype=bool)
+    nb = [-(-n // s) for n in shape]
+    w, kind, di, _, _ = _bcc_tables(s, h)
+    return (s, w, kind, di, np.zeros([b + 1 for b in nb], dtype=bool), np.zeros([b + 2 for b in nb], dtype=bool))
+
+
+def _certified_bcc(closest, shape: tuple, h: float, s: int, out: np.ndarray, stats: dict, corners: dict,
+                   need: tuple, nxt: tuple) -> dict:
+    """``_certified_cubic``'s bounds over the tetrahedra of the body-centred lattice of spacing
+    ``s`` (cube corners and centres; see ``_esdf_kernels``), at the NaN voxels of ``out``.
+
+    Only the nodes of tetrahedra holding a NaN voxel are queried (``need``: this level's
+    ``(need_corner, need_centre)``, marked by the level before), and only those ``corners`` (the
+    coarser levels' nodes, ``corner_known``) does not hold; ``nxt``: as ``_certified_cubic``'s.
+    At the same node count the BCC lattice sits nearer every voxel than the cubic one (covering
+    radius 0.70 against 0.87 of the cubic spacing), which tightens both bounds; tetrahedra:
+    ``_bcc_tables``. Returns this level's nodes.
+    """
+    from sidp_data import _esdf_kernels as K
+
+    need_c, need_m = need
+    tab_w, tab_kind, tab_di, tab_e, tab_E = _bcc_tables(s, h)
+    cq, cd2, known_c = corners["corner_q"], corners["corner_d2"], corners["corner_known"].copy()
+    flat_c, flat_m, pos = K.node_positions(need_c, known_c, need_m, s)
+    mq = np.zeros(need_m.shape + (3,), dtype=np.float32)
+    md2 = np.zeros(need_m.shape, dtype=np.float32)
+    if len(pos):
+        rel, dd = _query_nodes(closest, pos, h)  # one query for the level
+        K.scatter_nodes(flat_c, flat_m, rel, dd, cq, cd2, mq, md2)
+    stats["n_node_queries"] += len(pos)
+    K.certify_bcc(out, s, tab_w, tab_kind, tab_di, tab_e, tab_E, cq, cd2, mq, md2, float(h), _CERT_SLACK_M, *nxt)
+    return {"corner_q": cq, "corner_d2": cd2, "corner_known": known_c,
+            "centre_q": mq, "centre_d2": md2, "centre_known": need_m}
 
 
 def _certified_distance(closest, unsigned_query, grid: VoxelGrid, stats: dict,
                         surface: np.ndarray | None = None) -> np.ndarray:
-    """(X, Y, Z) float32 unsigned distances within h/2 of exact (see ``_certified_level``):
-    bounds from a 4-voxel node lattice, then a 2-voxel one in the blocks still open, then
-    exact queries at the voxels left (near the surface).
+    """(X, Y, Z) float32 unsigned distances within h/2 of exact where the distance d >= h, within
+    h nearer (see ``_certified_cubic``): bounds from the cubic lattice of ``_CERT_LEVELS[0]``
+    voxels, then from the BCC lattices of ``_CERT_LEVELS`` in the voxels still open, then exact
+    queries at the voxels left (near the surface).
 
     ``surface`` (X, Y, Z) bool, optional: voxels known to hold a point of the surface (the
     rasterised samples). Such a voxel's centre is within sqrt(3)/2 h of that point, so
@@ -646,20 +781,25 @@ def _certified_distance(closest, unsigned_query, grid: VoxelGrid, stats: dict,
     h = grid.voxel_size_m
     out = np.full(grid.shape, np.nan, dtype=np.float32)
     if surface is not None:
-        out[surface] = np.float32(_SURFACE_VOXEL_DISTANCE_VOXELS * h)
+        np.copyto(out, np.float32(_SURFACE_VOXEL_DISTANCE_VOXELS * h), where=surface)
         stats["n_surface_certified"] = int(np.count_nonzero(surface))
     stats["n_node_queries"] = 0
-    need = None
-    coarser = None
-    for s in _CERT_LEVELS:
-        level = _certified_level(closest, grid.shape, h, s, out, need, stats, coarser)
-        # Only a fully queried level can hand its nodes down.
-        coarser = level if need is None else None
-        # Blocks of the next (finer) level that still hold an open voxel.
-        if s != _CERT_LEVELS[-1]:
-            need = K.open_blocks(out, _CERT_LEVELS[_CERT_LEVELS.index(s) + 1])
+    levels = _CERT_LEVELS
+    for a, b in zip(levels, levels[1:]):
+        if a != 2 * b:
+            raise ValueError(f"_CERT_LEVELS must halve from level to level, got {levels}")
+    nxt = _next_level(grid.shape, h, levels[0])
+    q, d2 = _certified_cubic(closest, grid.shape, h, levels[0], out, stats, nxt[-1])
+    level = {"corner_q": q, "corner_d2": d2, "corner_known": np.ones(d2.shape, dtype=bool)}
+    for i, s in enumerate(levels):
+        if i:
+            level = _finer_corners(level, s, [-(-n // s) + 1 for n in grid.shape])
+        need = nxt[-2:]
+        nxt = _next_level(grid.shape, h, levels[i + 1] if i + 1 < len(levels) else None)
+        level = _certified_bcc(closest, grid.shape, h, s, out, stats, level, need, nxt)
+    del level
     flat = out.reshape(-1)
-    todo = np.flatnonzero(np.isnan(flat))
+    todo = K.nan_indices(flat)
     for i in range(0, len(todo), _BATCH_POINTS):
         idx = todo[i : i + _BATCH_POINTS]
         flat[idx] = unsigned_query(grid.centers_of(np.stack(np.unravel_index(idx, grid.shape), axis=1)))
@@ -743,7 +883,7 @@ def _distances(query, local: VoxelGrid, surface: np.ndarray, rasterise, grid: Vo
         stats["distance_mode_note"] = "band mode needs a padded grid over max_voxels: exact everywhere"
     elif closest is not None and config.distance_method == "certified":
         out = _certified_distance(closest, query, local, stats, surface=surface)
-        stats["distance_mode"] = "certified (within h/2 of exact)"
+        stats["distance_mode"] = "certified (within h/2 of exact at d >= h, h nearer)"
         return out
     out, stats["n_exact_queries"] = _exact_distance_all(query, local)
     stats["distance_mode"] = "exact"
@@ -799,15 +939,27 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
         raise InputDataError(source, "the mesh does not intersect the ESDF grid")
     stats["rasterise_s"] = time.perf_counter() - t
 
-    free, seed_source = _free_space(surface, grid, seeds_m, bounds, config, source, stats, "mesh")
-
     # Open3D works in float32: the scene and every query are placed relative to the grid origin
-    # so that far-from-origin coordinates (UTM, 1e6 m: 0.06 m ulp) keep their precision. (Its
-    # BVH build was measured in a background thread during rasterisation and flood fill: no
-    # faster on 2 cores, both sides use them.)
-    t = time.perf_counter()
-    scene = _open3d_scene(v - np.asarray(grid.origin_m), f, True)
-    stats["bvh_s"] = time.perf_counter() - t
+    # so that far-from-origin coordinates (UTM, 1e6 m: 0.06 m ulp) keep their precision. Its BVH
+    # build holds the GIL on one core, so it runs here while a thread floods free space (a
+    # GIL-free kernel, one core) on the other; ``ready`` tells when the flood has let go of the
+    # GIL (a thread that still needs it would only stall the build).
+    ready = threading.Event()
+
+    def flood_job():
+        try:
+            return _free_space(surface, grid, seeds_m, bounds, config, source, stats, "mesh", ready)
+        finally:
+            ready.set()
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        flood = pool.submit(flood_job)
+        ready.wait()
+        t = time.perf_counter()
+        failed = flood.done() and flood.exception() is not None
+        scene = None if failed else _open3d_scene(v - np.asarray(grid.origin_m), f, True)
+        stats["bvh_s"] = time.perf_counter() - t
+        free, seed_source = flood.result()  # raises the flood's InputDataError, if any
     t = time.perf_counter()
     local = _local_grid(grid)
     _refine_surface_sign(free, surface, scene, local, stats)

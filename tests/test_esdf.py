@@ -525,8 +525,8 @@ def _certified_vs_exact(v, f, grid, seeds=None):
     far = d >= H
     err = np.abs(np.abs(res.esdf_m) - d)
     assert err[far].max() <= HALF_VOXEL_M + FLOAT32_SLACK_M, f"{err[far].max() / H:.3f} voxels"
-    # Nearer than a voxel too: surface voxels get sqrt(3)/4 h without a query, within 0.433 h.
-    assert err.max() <= HALF_VOXEL_M + FLOAT32_SLACK_M, f"{err.max() / H:.3f} voxels near the surface"
+    # Nearer than a voxel the contract is one voxel (surface voxels get sqrt(3)/4 h, within 0.433 h).
+    assert err[~far].max() <= H + FLOAT32_SLACK_M, f"{err[~far].max() / H:.3f} voxels near the surface"
     assert res.stats["n_surface_certified"] > 0
     assert res.stats["n_exact_queries"] < grid.n_voxels
     return res, d
@@ -535,7 +535,7 @@ def _certified_vs_exact(v, f, grid, seeds=None):
 def test_certified_lattice_nodes_are_queried_once():
     import open3d as o3d
 
-    from sidp_data.esdf import _certified_distance, _open3d_scene
+    from sidp_data.esdf import _CERT_LEVELS, _certified_distance, _open3d_scene
 
     v, f = mesh_arrays(trimesh.creation.box((0.5, 0.4, 0.3), rotation_matrix(0.4, (0, 0, 1))))
     grid = VoxelGrid((0.0, 0.0, 0.0), H, (40, 38, 30))
@@ -552,10 +552,12 @@ def test_certified_lattice_nodes_are_queried_once():
     stats = {}
     out = _certified_distance(closest, query, grid, stats)
     pts = np.concatenate(asked)
-    assert len(asked) == 2  # the 4-voxel lattice, then the 2-voxel one
+    assert len(asked) == 1 + len(_CERT_LEVELS)  # the cubic lattice, then one query per BCC level
     assert len(np.unique(pts, axis=0)) == len(pts) == stats["n_node_queries"]
     d = query(grid.centers().reshape(-1, 3)).reshape(grid.shape)
-    assert np.abs(out - d).max() <= HALF_VOXEL_M + FLOAT32_SLACK_M
+    err = np.abs(out - d)
+    assert err[d >= H].max() <= HALF_VOXEL_M + FLOAT32_SLACK_M
+    assert err.max() <= H + FLOAT32_SLACK_M
 
 
 def test_certified_far_from_any_surface():
@@ -608,3 +610,74 @@ def test_compiled_kernels_survive_fork_and_threads():
     with ThreadPoolExecutor(max_workers=2) as ex:
         sums = list(ex.map(lambda _: float(np.abs(esdf_from_mesh(v, f, CFG).esdf_m).sum()), range(4)))
     assert sums == pytest.approx([ref] * 4, rel=1e-6)
+
+
+@pytest.mark.parametrize("s", [2, 4, 6])
+def test_bcc_tables_are_the_delaunay_tetrahedra(s):
+    from sidp_data.esdf import _bcc_tables
+
+    w, kind, di, e, E = _bcc_tables(s, H)
+    hs = s // 2
+    for t in range(s**3):
+        o = np.array([t // (s * s), (t // s) % s, t % s])  # voxel offset in its cube (cube 0)
+        assert np.all(w[t] >= 0) and abs(w[t].sum() - 1) < 1e-12
+        # Node positions in voxels: centres (index m, cube m - 1) at (m - 1) s + s/2, corners at i s.
+        pos = np.where(kind[t][:, None] == 0, (di[t] - 1) * s + hs, di[t] * s)
+        assert np.allclose((w[t][:, None] * pos).sum(axis=0), o)  # barycentric: sum w v = x
+        assert np.allclose(e[t], (o - pos) * H)
+        assert abs(E[t] - np.sum(w[t] * np.sum(e[t] ** 2, axis=1))) < 1e-15
+        used = pos[w[t] > 0]
+        # The vertices lie in the cube or the next centre out, within the covering radius's reach.
+        assert np.all(np.linalg.norm(used - o, axis=1) <= s * (1 + 1e-9))
+        # A Delaunay tetrahedron of the BCC lattice: two centres s apart, an edge of the face
+        # between them (two corners s apart), each corner sqrt(3) s / 2 from each centre.
+        full = pos
+        c, cp, e0, e1 = full
+        assert np.isclose(np.linalg.norm(c - cp), s) and np.isclose(np.linalg.norm(e0 - e1), s)
+        for a in (c, cp):
+            for b in (e0, e1):
+                assert np.isclose(np.linalg.norm(a - b), np.sqrt(3) * s / 2)
+
+
+def test_flood_fill_matches_scipy_label():
+    from sidp_data import _esdf_kernels as K
+
+    rng = np.random.default_rng(3)
+    for shape, p in [((23, 17, 11), 0.3), ((40, 31, 9), 0.45), ((8, 9, 1), 0.2)]:
+        surface = rng.random(shape) < p
+        labels, _ = ndimage.label(~surface)
+        seeds = rng.integers(0, surface.size, 5).astype(np.int64)
+        ref = np.isin(labels, np.unique(labels.reshape(-1)[seeds][labels.reshape(-1)[seeds] > 0]))
+        free = np.zeros(shape, dtype=bool)
+        n = K.flood_free(surface, seeds, False, free)
+        assert np.array_equal(free, ref) and n == ref.sum()
+        edge = np.unique(np.concatenate([x.ravel() for x in (labels[0], labels[-1], labels[:, 0], labels[:, -1],
+                                                             labels[:, :, 0], labels[:, :, -1])]))
+        ref_b = np.isin(labels, edge[edge > 0])
+        free = np.zeros(shape, dtype=bool)
+        n = K.flood_free(surface, np.zeros(0, dtype=np.int64), True, free)
+        assert np.array_equal(free, ref_b) and n == ref_b.sum()
+
+
+def test_estimate_keeps_the_accuracy_contract():
+    # For d in [lo, up]: the value is within h/2 of every d >= h and within h of every d < h;
+    # NaN only where no value is.
+    from sidp_data._esdf_kernels import _estimate
+
+    h, slack = 1.0, 1e-9
+    rng = np.random.default_rng(5)
+    lo = rng.uniform(0, 3, 20000) * rng.integers(0, 2, 20000)  # half of them lo = 0
+    up = lo + rng.uniform(0, 2.5, 20000)
+    for a, b in zip(lo, up):
+        est = _estimate(a, b, h, slack)
+        d = np.linspace(a, b, 41)
+        d = np.union1d(d, [h]) if a <= h <= b else d  # the tolerance steps at d = h
+        tol = np.where(d >= h, h / 2, h)
+        # Brute force: the feasible values form an interval [max(d - tol), min(d + tol)].
+        feasible = np.max(d - tol) <= np.min(d + tol) - slack
+        if math.isnan(est):
+            assert not feasible, (a, b)
+        else:
+            assert np.all(np.abs(est - d) <= tol + 1e-12), (a, b, est)
+        if b - a <= h - slack:
+            assert est == 0.5 * (a + b)

@@ -117,10 +117,12 @@ def peak_memory(fn):
 
 
 def accuracy(esdf_m, d_exact, h):
-    """max, p99.9, p99 of | |esdf| - d | / h at voxels with d >= h."""
+    """max, p99.9, p99 of | |esdf| - d | / h at voxels with d >= h; and its max at d < h."""
     far = d_exact >= h
-    err = np.abs(np.abs(esdf_m[far]) - d_exact[far]) / h
-    return float(err.max()), float(np.percentile(err, 99.9)), float(np.percentile(err, 99))
+    err = np.abs(np.abs(esdf_m) - d_exact) / h
+    near = float(err[~far].max()) if (~far).any() else 0.0
+    err = err[far]
+    return float(err.max()), float(np.percentile(err, 99.9)), float(np.percentile(err, 99)), near
 
 
 def bench_grid(name, v, f, grid, repeat, band_voxels):
@@ -153,10 +155,11 @@ def bench_grid(name, v, f, grid, repeat, band_voxels):
     sc = res_cert.stats
     print(f"esdf_from_mesh certified (default): {t_cert:.3f} s = {grid.n_voxels / t_cert / 1e6:.1f} M voxels/s "
           f"[{sc['n_node_queries'] / grid.n_voxels:.1%} lattice nodes + {sc['n_exact_queries'] / grid.n_voxels:.1%} "
-          f"voxels exact; rasterise {sc['rasterise_s']:.3f}, flood {sc['flood_s']:.3f}, Open3D BVH {sc['bvh_s']:.3f}, "
+          f"voxels exact; rasterise {sc['rasterise_s']:.3f}, flood {sc['flood_s']:.3f} beside Open3D BVH "
+          f"{sc['bvh_s']:.3f}, "
           f"sign refine {sc['sign_refine_s']:.3f}, distance {sc['distance_s']:.3f} s]")
     print(f"esdf_from_mesh exact: {t_exact:.3f} s = {grid.n_voxels / t_exact / 1e6:.1f} M voxels/s "
-          f"[rasterise {st['rasterise_s']:.3f}, flood {st['flood_s']:.3f}, Open3D BVH {st['bvh_s']:.3f}, "
+          f"[rasterise {st['rasterise_s']:.3f}, flood {st['flood_s']:.3f} beside Open3D BVH {st['bvh_s']:.3f}, "
           f"sign refine {st['sign_refine_s']:.3f}, "
           f"distance {st['distance_s']:.3f} s]")
     sb = res_band.stats
@@ -168,8 +171,9 @@ def bench_grid(name, v, f, grid, repeat, band_voxels):
     acc = {}
     for label, r in (("exact", res), ("certified", res_cert), ("band", res_band)):
         acc[label] = accuracy(r.esdf_m, d_exact, h)
-        mx, p999, p99 = acc[label]
-        print(f"accuracy {label}: | |esdf| - exact | at d >= h: max {mx:.3f}, p99.9 {p999:.3f}, p99 {p99:.3f} voxels")
+        mx, p999, p99, near = acc[label]
+        print(f"accuracy {label}: | |esdf| - exact | at d >= h: max {mx:.3f}, p99.9 {p999:.3f}, p99 {p99:.3f} "
+              f"voxels; at d < h: max {near:.3f}")
     # Outside the closed room is unreachable from the seed (occupied here, "outside" for ray
     # parity): compare signs in the room's air only.
     air = np.ones(grid.shape, dtype=bool)
@@ -184,7 +188,8 @@ def bench_grid(name, v, f, grid, repeat, band_voxels):
           f"({wrong / far.sum():.2%})")
     print(f"free voxels {st['n_free_voxels']:,}, surface voxels {st['n_surface_voxels']:,}, "
           f"samples {st['n_surface_samples']:,}, sign-refined {st['sign_refine_flipped']:,}")
-    print("targets: >= 10 M voxels/s, >= 5x Open3D signed, <= 40 B/voxel, max error <= 0.5 voxel at d >= h")
+    print("targets: >= 10 M voxels/s, >= 5x Open3D signed, <= 40 B/voxel, max error <= 0.5 voxel at d >= h "
+          "(and, this library's own, <= 1 voxel nearer)")
     for label, t_run in (("exact", t_exact), ("certified", t_cert), ("band", t_band)):
         rate = grid.n_voxels / t_run / 1e6
         print(f"  {label:9s}: {rate:5.1f} M voxels/s [{'met' if rate >= 10 else 'MISSED'}], "

@@ -496,6 +496,42 @@ def nan_indices(flat):
     return out
 
 
+@njit(cache=True, nogil=True)
+def sign_rays(cand, decided, free_flat, shape, axis, step, h, overshoot):
+    """The rays of one direction of ``sidp_data.esdf._refine_surface_sign``: for the undecided
+    candidates (flat indices ``cand``, ``decided`` bool) whose neighbour at -``step`` along
+    ``axis`` exists and is free, a ray from that neighbour's centre (pulled back by
+    ``overshoot`` h) towards the candidate's centre, length h (Open3D layout: origin,
+    direction; voxel (0, 0, 0) at the coordinate origin). Returns (indices into ``cand``, rays)."""
+    X, Y, Z = shape
+    strides = (Y * Z, Z, 1)
+    st = strides[axis]
+    n_ax = shape[axis]
+    sel = np.empty(cand.shape[0], dtype=np.int64)
+    n = 0
+    for i in range(cand.shape[0]):
+        if decided[i]:
+            continue
+        c = cand[i]
+        coord = (c // st) % n_ax
+        if step == 1 and coord < 1:
+            continue
+        if step == -1 and coord > n_ax - 2:
+            continue
+        if free_flat[c - step * st]:
+            sel[n] = i
+            n += 1
+    rays = np.zeros((n, 6), dtype=np.float32)
+    for r in range(n):
+        c = cand[sel[r]]
+        ijk = (c // (Y * Z), (c // Z) % Y, c % Z)
+        for a in range(3):
+            rays[r, a] = ijk[a] * h
+        rays[r, axis] -= step * h * (1.0 + overshoot)
+        rays[r, 3 + axis] = step * h
+    return sel[:n].copy(), rays
+
+
 def _one_launch_at_a_time(kernel):
     """``kernel`` behind ``_LAUNCH`` (the work queue takes one parallel launch at a time)."""
 

@@ -384,12 +384,18 @@ def _rasterise_mesh(vertices_m: np.ndarray, faces: np.ndarray, grid: VoxelGrid) 
     ``_esdf_kernels.rasterise_triangles``); and the number of samples."""
     from sidp_data import _esdf_kernels as K
 
-    v_idx = np.ascontiguousarray(grid.world_to_index(vertices_m), dtype=np.float64)
-    f = np.ascontiguousarray(faces, dtype=np.int64)
+    v_idx, f, n_chunks = _rasterise_inputs(vertices_m, faces, grid)
     surface = np.zeros(grid.shape, dtype=bool)
-    n_chunks = max(1, min(256, len(f) // 512))
     n = K.rasterise_triangles(v_idx, f, _ROW_SPACING_VOXELS, _ALONG_SPACING_VOXELS, surface, n_chunks)
     return surface, int(n)
+
+
+def _rasterise_inputs(vertices_m: np.ndarray, faces: np.ndarray, grid: VoxelGrid) -> tuple:
+    """The rasteriser's inputs: vertices in voxel index coordinates (float64), faces (int64) and
+    the number of parallel chunks of faces."""
+    v_idx = np.ascontiguousarray(grid.world_to_index(vertices_m), dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    return v_idx, f, max(1, min(256, len(f) // 512))
 
 
 def _rasterise_points(points_m: np.ndarray, grid: VoxelGrid) -> np.ndarray:
@@ -419,44 +425,50 @@ def _mark_voxels(mask: np.ndarray, pts_idx: np.ndarray) -> None:
 # Free space
 
 
-def _flood_free(surface: np.ndarray, grid: VoxelGrid, seeds_m, source, stats: dict,
-                ready: threading.Event | None = None) -> tuple[np.ndarray, str]:
-    """(X, Y, Z) bool: non-surface voxels 6-connected to a seed; and the seed source.
-
-    ``ready``, if given, is set just before the (GIL-free) fill starts, for a caller that runs
-    GIL-holding work beside it."""
-    from sidp_data import _esdf_kernels as K
-
+def _seed_voxels(seeds_m, grid: VoxelGrid, source, stats: dict) -> tuple[np.ndarray, str]:
+    """Flat voxel indices (int64) of the seed points inside the grid, and the seed source
+    ("given", or "boundary" when ``seeds_m`` is None: the fill seeds the grid's outer faces)."""
     if seeds_m is None:
-        seed_source = "boundary"
-        seeds = np.zeros(0, dtype=np.int64)
-    else:
-        seed_source = "given"
-        s = np.asarray(seeds_m, dtype=np.float64)
-        if s.ndim != 2 or s.shape[1] != 3 or len(s) == 0:
-            raise InputDataError(source, f"seed points must have shape (N, 3) with N >= 1, got {s.shape}")
-        finite = np.isfinite(s).all(axis=1)
-        ijk = np.rint(grid.world_to_index(np.where(finite[:, None], s, 0.0))).astype(np.int64)
-        inside = finite & np.all((ijk >= 0) & (ijk < np.asarray(grid.shape)), axis=1)
-        seeds = np.ravel_multi_index(tuple(ijk[inside].T), grid.shape).astype(np.int64)
+        return np.zeros(0, dtype=np.int64), "boundary"
+    s = np.asarray(seeds_m, dtype=np.float64)
+    if s.ndim != 2 or s.shape[1] != 3 or len(s) == 0:
+        raise InputDataError(source, f"seed points must have shape (N, 3) with N >= 1, got {s.shape}")
+    finite = np.isfinite(s).all(axis=1)
+    ijk = np.rint(grid.world_to_index(np.where(finite[:, None], s, 0.0))).astype(np.int64)
+    inside = finite & np.all((ijk >= 0) & (ijk < np.asarray(grid.shape)), axis=1)
+    stats["seeds_given"] = int(len(s))
+    stats["seeds_skipped_outside"] = int(np.count_nonzero(~inside))
+    return np.ravel_multi_index(tuple(ijk[inside].T), grid.shape).astype(np.int64), "given"
+
+
+def _check_flood(surface: np.ndarray, seeds: np.ndarray, seed_source: str, n_free: int, source,
+                 stats: dict) -> None:
+    """The seed counts of ``stats``, and the errors of a fill (``_esdf_kernels.flood_free``)
+    that found no free space."""
+    if seed_source == "given":
         on_surface = surface.reshape(-1)[seeds]
-        stats["seeds_given"] = int(len(s))
-        stats["seeds_skipped_outside"] = int(np.count_nonzero(~inside))
         stats["seeds_skipped_surface"] = int(np.count_nonzero(on_surface))
         stats["seeds_used"] = int(np.count_nonzero(~on_surface))
         if stats["seeds_used"] == 0:
             raise InputDataError(
                 source,
-                f"none of the {len(s)} seed points is usable ({stats['seeds_skipped_outside']} outside the grid "
-                f"or not finite, {stats['seeds_skipped_surface']} on the surface); give a point in free space",
+                f"none of the {stats['seeds_given']} seed points is usable ({stats['seeds_skipped_outside']} "
+                f"outside the grid or not finite, {stats['seeds_skipped_surface']} on the surface); give a point "
+                f"in free space",
             )
-    free = np.zeros(grid.shape, dtype=bool)
-    if ready is not None:
-        ready.set()
-    n_free = K.flood_free(surface, seeds, seed_source == "boundary", free)
     if n_free == 0:  # only boundary seeding can reach nothing: every boundary voxel is surface
         raise InputDataError(source, "the mesh covers the whole grid boundary: no free space to seed; "
                              "give a seed (--seed-point x,y,z) or a larger --margin-m")
+
+
+def _flood_free(surface: np.ndarray, grid: VoxelGrid, seeds_m, source, stats: dict) -> tuple[np.ndarray, str]:
+    """(X, Y, Z) bool: non-surface voxels 6-connected to a seed; and the seed source."""
+    from sidp_data import _esdf_kernels as K
+
+    seeds, seed_source = _seed_voxels(seeds_m, grid, source, stats)
+    free = np.zeros(grid.shape, dtype=bool)
+    n_free = K.flood_free(surface, seeds, seed_source == "boundary", free)
+    _check_flood(surface, seeds, seed_source, n_free, source, stats)
     return free, seed_source
 
 
@@ -488,11 +500,10 @@ def _check_not_closed(free: np.ndarray, surface: np.ndarray, grid: VoxelGrid, bo
 
 
 def _free_space(surface: np.ndarray, grid: VoxelGrid, seeds_m, bounds_m: np.ndarray, config: EsdfConfig, source,
-                stats: dict, what: str, ready: threading.Event | None = None) -> tuple[np.ndarray, str]:
-    """Flood fill from the seeds (or the boundary), refusing a closed source seeded from outside.
-    ``ready``: see ``_flood_free``."""
+                stats: dict, what: str) -> tuple[np.ndarray, str]:
+    """Flood fill from the seeds (or the boundary), refusing a closed source seeded from outside."""
     t = time.perf_counter()
-    free, seed_source = _flood_free(surface, grid, seeds_m, source, stats, ready)
+    free, seed_source = _flood_free(surface, grid, seeds_m, source, stats)
     if seed_source == "boundary" and config.closed_free_fraction > 0:
         _check_not_closed(free, surface, grid, bounds_m, config, source, stats, what)
     stats["flood_s"] = time.perf_counter() - t
@@ -507,31 +518,27 @@ def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: Vox
     """
     import open3d as o3d
 
+    from sidp_data import _esdf_kernels as K
+
     h = grid.voxel_size_m
-    X, Y, Z = grid.shape
+    origin = np.asarray(grid.origin_m, dtype=np.float32)
     free_flat = free.reshape(-1)
     # Work on the flat indices of the surface voxels only (a few % of the grid).
     cand = np.flatnonzero(surface.reshape(-1) & ~free_flat)
     n_rays = n_flipped = rounds = 0
-    strides = (Y * Z, Z, 1)
     for rounds in range(1, _SIGN_REFINE_ROUNDS + 1):
         if len(cand) == 0:
             break
-        ijk = np.stack(np.unravel_index(cand, grid.shape), axis=1)
         decided = np.zeros(len(cand), dtype=bool)
         for axis in range(3):
             for step in (1, -1):
                 # Candidates whose neighbour at -step along the axis is free: ray from that
                 # neighbour's centre to the candidate's centre.
-                has_nb = ijk[:, axis] >= 1 if step == 1 else ijk[:, axis] <= grid.shape[axis] - 2
-                sel = np.flatnonzero(has_nb & ~decided)
-                sel = sel[free_flat[cand[sel] - step * strides[axis]]]
+                sel, rays = K.sign_rays(cand, decided, free_flat, grid.shape, axis, step, float(h), _RAY_OVERSHOOT)
                 if len(sel) == 0:
                     continue
-                rays = np.zeros((len(sel), 6), dtype=np.float32)
-                rays[:, :3] = grid.centers_of(ijk[sel])
-                rays[:, axis] -= step * h * (1.0 + _RAY_OVERSHOOT)
-                rays[:, 3 + axis] = step * h
+                if origin.any():
+                    rays[:, :3] += origin
                 blocked = scene.test_occlusions(
                     o3d.core.Tensor(rays), tnear=0.0, tfar=1.0 + 2.0 * _RAY_OVERSHOOT).numpy()
                 n_rays += len(sel)
@@ -939,27 +946,34 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
         raise InputDataError(source, "the mesh does not intersect the ESDF grid")
     stats["rasterise_s"] = time.perf_counter() - t
 
-    # Open3D works in float32: the scene and every query are placed relative to the grid origin
-    # so that far-from-origin coordinates (UTM, 1e6 m: 0.06 m ulp) keep their precision. Its BVH
-    # build holds the GIL on one core, so it runs here while a thread floods free space (a
-    # GIL-free kernel, one core) on the other; ``ready`` tells when the flood has let go of the
-    # GIL (a thread that still needs it would only stall the build).
+    # The flood fill (a GIL-free kernel on one core) runs in a thread while this one builds
+    # Open3D's BVH, which holds the GIL on one core; ``ready`` says when the thread has its
+    # inputs (a thread that still needed the GIL would only stall the build). Rasterising there
+    # too was measured slower: three threads on two cores. Open3D works in float32: the scene
+    # and every query are placed relative to the grid origin so that far-from-origin
+    # coordinates (UTM, 1e6 m: 0.06 m ulp) keep their precision.
+    from sidp_data import _esdf_kernels as K
+
+    seeds, seed_source = _seed_voxels(seeds_m, grid, source, stats)
+    free = np.zeros(grid.shape, dtype=bool)
     ready = threading.Event()
 
     def flood_job():
-        try:
-            return _free_space(surface, grid, seeds_m, bounds, config, source, stats, "mesh", ready)
-        finally:
-            ready.set()
+        t0 = time.perf_counter()
+        ready.set()
+        return K.flood_free(surface, seeds, seed_source == "boundary", free), time.perf_counter() - t0
 
     with ThreadPoolExecutor(max_workers=1) as pool:
-        flood = pool.submit(flood_job)
+        job = pool.submit(flood_job)
         ready.wait()
         t = time.perf_counter()
-        failed = flood.done() and flood.exception() is not None
-        scene = None if failed else _open3d_scene(v - np.asarray(grid.origin_m), f, True)
+        scene = _open3d_scene(v - np.asarray(grid.origin_m), f, True)
         stats["bvh_s"] = time.perf_counter() - t
-        free, seed_source = flood.result()  # raises the flood's InputDataError, if any
+        n_free, stats["flood_s"] = job.result()
+    _check_flood(surface, seeds, seed_source, int(n_free), source, stats)
+    if seed_source == "boundary" and config.closed_free_fraction > 0:
+        _check_not_closed(free, surface, grid, bounds, config, source, stats, "mesh")
+
     t = time.perf_counter()
     local = _local_grid(grid)
     _refine_surface_sign(free, surface, scene, local, stats)

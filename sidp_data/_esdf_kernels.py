@@ -532,6 +532,44 @@ def sign_rays(cand, decided, free_flat, shape, axis, step, h, overshoot):
     return sel[:n].copy(), rays
 
 
+@njit(cache=True, parallel=True, nogil=True)
+def _trilinear(field, ox, oy, oz, inv_h, pts, outside, tol, out):
+    """``sidp_data.esdf.sample_trilinear``'s interpolation of ``field`` (X, Y, Z) float32, voxel
+    (0, 0, 0) centred at (ox, oy, oz), at ``pts`` (N, 3) float64 into ``out`` (N,) float32.
+
+    Points outside the hull of the voxel centres (by more than ``tol`` voxels) or not finite get
+    ``outside``. The lower corner is clipped to the last cell, so a point on the far face has
+    weight 1 on the last centre; an axis of one voxel interpolates nothing along it.
+    """
+    X, Y, Z = field.shape
+    for n in prange(pts.shape[0]):
+        ux = (pts[n, 0] - ox) * inv_h
+        uy = (pts[n, 1] - oy) * inv_h
+        uz = (pts[n, 2] - oz) * inv_h
+        # NaN compares False: outside.
+        if not (ux >= -tol and ux <= X - 1 + tol and uy >= -tol and uy <= Y - 1 + tol
+                and uz >= -tol and uz <= Z - 1 + tol):
+            out[n] = outside
+            continue
+        ux = min(max(ux, 0.0), X - 1.0)
+        uy = min(max(uy, 0.0), Y - 1.0)
+        uz = min(max(uz, 0.0), Z - 1.0)
+        i = min(int(math.floor(ux)), max(X - 2, 0))
+        j = min(int(math.floor(uy)), max(Y - 2, 0))
+        k = min(int(math.floor(uz)), max(Z - 2, 0))
+        wx, wy, wz = ux - i, uy - j, uz - k
+        i1 = i + 1 if X > 1 else i
+        j1 = j + 1 if Y > 1 else j
+        k1 = k + 1 if Z > 1 else k
+        c00 = field[i, j, k] + wz * (field[i, j, k1] - field[i, j, k])
+        c01 = field[i, j1, k] + wz * (field[i, j1, k1] - field[i, j1, k])
+        c10 = field[i1, j, k] + wz * (field[i1, j, k1] - field[i1, j, k])
+        c11 = field[i1, j1, k] + wz * (field[i1, j1, k1] - field[i1, j1, k])
+        c0 = c00 + wy * (c01 - c00)
+        c1 = c10 + wy * (c11 - c10)
+        out[n] = c0 + wx * (c1 - c0)
+
+
 def _one_launch_at_a_time(kernel):
     """``kernel`` behind ``_LAUNCH`` (the work queue takes one parallel launch at a time)."""
 
@@ -546,3 +584,4 @@ def _one_launch_at_a_time(kernel):
 rasterise_triangles = _one_launch_at_a_time(_rasterise_triangles)
 certify_blocks = _one_launch_at_a_time(_certify_blocks)
 certify_bcc = _one_launch_at_a_time(_certify_bcc)
+trilinear = _one_launch_at_a_time(_trilinear)

@@ -63,7 +63,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -1051,59 +1050,19 @@ def sample_trilinear(esdf_m: np.ndarray, grid: VoxelGrid, points_m, outside_valu
     Defined inside the hull of the voxel centres; points outside it (or not finite) get
     ``outside_value``. Same values as ``scipy.ndimage.map_coordinates(order=1, mode="constant")``.
     """
+    from sidp_data import _esdf_kernels as K
+
     field_ = np.ascontiguousarray(esdf_m, dtype=np.float32)
     if field_.shape != grid.shape:
         raise ValueError(f"esdf_m has shape {field_.shape}, the grid {grid.shape}")
     pts = np.asarray(points_m, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points_m must have shape (N, 3), got {pts.shape}")
-    n = len(pts)
-    out = np.empty(n, dtype=np.float32)
-    if n == 0:
+    out = np.empty(len(pts), dtype=np.float32)
+    if len(pts) == 0:
         return out
-    flat = field_.reshape(-1)
-    # Chunks that fit in cache-sized temporaries; two threads because numpy releases the GIL.
-    chunk = 1 << 16
-    starts = range(0, n, chunk)
-
-    def work(s):
-        _trilinear_chunk(flat, grid, pts[s : s + chunk], np.float32(outside_value), out[s : s + chunk])
-
-    if n <= chunk:
-        work(0)
-    else:
-        with ThreadPoolExecutor(max_workers=min(_N_THREADS, os.cpu_count() or 1)) as ex:
-            list(ex.map(work, starts))
+    ox, oy, oz = (float(c) for c in grid.origin_m)
+    # The tolerance keeps a point computed at the last centre (off by float rounding) inside.
+    K.trilinear(field_, ox, oy, oz, 1.0 / grid.voxel_size_m, np.ascontiguousarray(pts), np.float32(outside_value),
+                _HULL_TOL_VOXELS, out)
     return out
-
-
-def _trilinear_chunk(flat: np.ndarray, grid: VoxelGrid, pts: np.ndarray, outside: np.float32,
-                     out: np.ndarray) -> None:
-    X, Y, Z = grid.shape
-    u = (pts - np.asarray(grid.origin_m)) * (1.0 / grid.voxel_size_m)
-    upper = np.array([X - 1, Y - 1, Z - 1], dtype=np.float64)
-    # NaN compares False: outside. The tolerance keeps a point computed at the last centre
-    # (off by float rounding) inside.
-    inside = np.all((u >= -_HULL_TOL_VOXELS) & (u <= upper + _HULL_TOL_VOXELS), axis=1)
-    u = np.clip(u, 0, upper)
-    # The lower corner is clipped to the last cell so that a point on the far face interpolates
-    # with weight 1 on the last centre; an axis of one voxel gets weight 0 on its copy.
-    i0 = np.clip(np.floor(np.where(inside[:, None], u, 0.0)), 0, np.maximum(upper - 1, 0)).astype(np.int64)
-    w = (u - i0).astype(np.float32)
-    w = np.where(inside[:, None], w, np.float32(0))
-    dx = Y * Z if X > 1 else 0
-    dy = Z if Y > 1 else 0
-    dz = 1 if Z > 1 else 0
-    base = (i0[:, 0] * Y + i0[:, 1]) * Z + i0[:, 2]
-    wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
-    c00 = flat[base] + wz * (flat[base + dz] - flat[base])
-    b = base + dy
-    c01 = flat[b] + wz * (flat[b + dz] - flat[b])
-    b = base + dx
-    c10 = flat[b] + wz * (flat[b + dz] - flat[b])
-    b = base + dx + dy
-    c11 = flat[b] + wz * (flat[b + dz] - flat[b])
-    c0 = c00 + wy * (c01 - c00)
-    c1 = c10 + wy * (c11 - c10)
-    val = c0 + wx * (c1 - c0)
-    out[:] = np.where(inside, val, outside)

@@ -637,8 +637,10 @@ def _certified_cubic(closest, shape: tuple, h: float, s: int, out: np.ndarray, s
 def _finer_corners(coarse: dict, s: int, nn: list) -> dict:
     """The corner nodes of the BCC level ``s`` that the level 2 s already knows: its corners
     (index a -> 2 a) and its cube centres (centre index m, position (2 m - 1) s -> 2 m - 1)."""
-    q = np.zeros(nn + [3], dtype=np.float32)
-    d2 = np.zeros(nn, dtype=np.float32)
+    # Only known or queried nodes are ever read (the kernels read the nodes that open voxels
+    # mark), so the rest may hold anything.
+    q = np.empty(nn + [3], dtype=np.float32)
+    d2 = np.empty(nn, dtype=np.float32)
     known = np.zeros(nn, dtype=bool)
     for src, first in (("corner", 0), ("centre", 1)):
         cq, cd2, ck = coarse[src + "_q"], coarse[src + "_d2"], coarse[src + "_known"]
@@ -759,8 +761,8 @@ def _certified_bcc(closest, shape: tuple, h: float, s: int, out: np.ndarray, sta
     tab_w, tab_kind, tab_di, tab_e, tab_E = _bcc_tables(s, h)
     cq, cd2, known_c = corners["corner_q"], corners["corner_d2"], corners["corner_known"].copy()
     flat_c, flat_m, pos = K.node_positions(need_c, known_c, need_m, s)
-    mq = np.zeros(need_m.shape + (3,), dtype=np.float32)
-    md2 = np.zeros(need_m.shape, dtype=np.float32)
+    mq = np.empty(need_m.shape + (3,), dtype=np.float32)  # read only where queried (``need_m``)
+    md2 = np.empty(need_m.shape, dtype=np.float32)
     if len(pos):
         rel, dd = _query_nodes(closest, pos, h)  # one query for the level
         K.scatter_nodes(flat_c, flat_m, rel, dd, cq, cd2, mq, md2)

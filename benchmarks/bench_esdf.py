@@ -155,11 +155,11 @@ def bench_grid(name, v, f, grid, repeat, band_voxels):
     sc = res_cert.stats
     print(f"esdf_from_mesh certified (default): {t_cert:.3f} s = {grid.n_voxels / t_cert / 1e6:.1f} M voxels/s "
           f"[{sc['n_node_queries'] / grid.n_voxels:.1%} lattice nodes + {sc['n_exact_queries'] / grid.n_voxels:.1%} "
-          f"voxels exact; rasterise {sc['rasterise_s']:.3f}, flood {sc['flood_s']:.3f} beside Open3D BVH "
+          f"voxels exact; rasterise + flood {sc['rasterise_flood_s']:.3f} beside Open3D BVH "
           f"{sc['bvh_s']:.3f}, "
           f"sign refine {sc['sign_refine_s']:.3f}, distance {sc['distance_s']:.3f} s]")
     print(f"esdf_from_mesh exact: {t_exact:.3f} s = {grid.n_voxels / t_exact / 1e6:.1f} M voxels/s "
-          f"[rasterise {st['rasterise_s']:.3f}, flood {st['flood_s']:.3f} beside Open3D BVH {st['bvh_s']:.3f}, "
+          f"[rasterise + flood {st['rasterise_flood_s']:.3f} beside Open3D BVH {st['bvh_s']:.3f}, "
           f"sign refine {st['sign_refine_s']:.3f}, "
           f"distance {st['distance_s']:.3f} s]")
     sb = res_band.stats

@@ -45,64 +45,71 @@ def _mark(px, py, pz, mask):
 
 @njit(cache=True, parallel=True, nogil=True)
 def _rasterise_triangles(v_idx, faces, row_spacing, along_spacing, mask, n_chunks):
-    """Mark ``mask`` (X, Y, Z) bool at the voxels holding a sample of the triangles.
+    """Mark ``mask`` (X, Y, Z) bool at the voxels holding a sample of the triangles
+    (``_rasterise_faces``), the faces split into ``n_chunks`` parallel chunks; concurrent writes
+    only ever store True. Returns the number of samples."""
+    n_faces = faces.shape[0]
+    counts = np.zeros(n_chunks, dtype=np.int64)
+    for ch in prange(n_chunks):
+        counts[ch] = _rasterise_faces(v_idx, faces, row_spacing, along_spacing, mask, ch * n_faces // n_chunks,
+                                      (ch + 1) * n_faces // n_chunks)
+    return counts.sum()
+
+
+@njit(cache=True, nogil=True)
+def _rasterise_faces(v_idx, faces, row_spacing, along_spacing, mask, f_lo, f_hi):
+    """Mark ``mask`` (X, Y, Z) bool at the voxels holding a sample of the triangles
+    ``f_lo .. f_hi - 1``; returns the number of samples.
 
     ``v_idx`` (V, 3) float64 vertices in voxel index coordinates, ``faces`` (F, 3) int64.
     The sample layout is ``sidp_data.esdf.surface_samples``'s: rows parallel to the longest
     edge, ``row_spacing`` apart, each sampled at most ``along_spacing`` apart, ends included;
-    float64 throughout. Faces are split into ``n_chunks`` parallel chunks; concurrent writes
-    only ever store True. Returns the number of samples.
+    float64 throughout.
     """
-    n_faces = faces.shape[0]
-    counts = np.zeros(n_chunks, dtype=np.int64)
-    for ch in prange(n_chunks):
-        f_lo = ch * n_faces // n_chunks
-        f_hi = (ch + 1) * n_faces // n_chunks
-        n = 0
-        for fi in range(f_lo, f_hi):
-            t0 = faces[fi, 0]
-            t1 = faces[fi, 1]
-            t2 = faces[fi, 2]
-            l0 = 0.0
-            l1 = 0.0
-            l2 = 0.0
-            for a in range(3):
-                l0 += (v_idx[t1, a] - v_idx[t0, a]) ** 2
-                l1 += (v_idx[t2, a] - v_idx[t1, a]) ** 2
-                l2 += (v_idx[t0, a] - v_idx[t2, a]) ** 2
-            # Rotate so that (A, B) is the longest edge (first maximum, as np.argmax) and C the apex.
-            if l0 >= l1 and l0 >= l2:
-                ia, ib, ic = t0, t1, t2
-            elif l1 >= l2:
-                ia, ib, ic = t1, t2, t0
-            else:
-                ia, ib, ic = t2, t0, t1
-            ax, ay, az = v_idx[ia, 0], v_idx[ia, 1], v_idx[ia, 2]
-            bax, bay, baz = v_idx[ib, 0] - ax, v_idx[ib, 1] - ay, v_idx[ib, 2] - az
-            cax, cay, caz = v_idx[ic, 0] - ax, v_idx[ic, 1] - ay, v_idx[ic, 2] - az
-            base = math.sqrt(bax * bax + bay * bay + baz * baz)
-            cx = bay * caz - baz * cay
-            cy = baz * cax - bax * caz
-            cz = bax * cay - bay * cax
-            area2 = math.sqrt(cx * cx + cy * cy + cz * cz)
-            height = area2 / base if base > 0.0 else 0.0
-            n_rows = max(int(math.ceil(height / row_spacing)), 1)
-            for r in range(n_rows + 1):
-                frac = r / n_rows
-                p0x = ax + frac * cax
-                p0y = ay + frac * cay
-                p0z = az + frac * caz
-                dx = bax * (1.0 - frac)
-                dy = bay * (1.0 - frac)
-                dz = baz * (1.0 - frac)
-                n_pts = int(math.ceil((1.0 - frac) * base / along_spacing)) + 1
-                denom = max(n_pts - 1, 1)
-                for j in range(n_pts):
-                    s = j / denom
-                    _mark(p0x + s * dx, p0y + s * dy, p0z + s * dz, mask)
-                n += n_pts
-        counts[ch] = n
-    return counts.sum()
+    n = 0
+    for fi in range(f_lo, f_hi):
+        t0 = faces[fi, 0]
+        t1 = faces[fi, 1]
+        t2 = faces[fi, 2]
+        l0 = 0.0
+        l1 = 0.0
+        l2 = 0.0
+        for a in range(3):
+            l0 += (v_idx[t1, a] - v_idx[t0, a]) ** 2
+            l1 += (v_idx[t2, a] - v_idx[t1, a]) ** 2
+            l2 += (v_idx[t0, a] - v_idx[t2, a]) ** 2
+        # Rotate so that (A, B) is the longest edge (first maximum, as np.argmax) and C the apex.
+        if l0 >= l1 and l0 >= l2:
+            ia, ib, ic = t0, t1, t2
+        elif l1 >= l2:
+            ia, ib, ic = t1, t2, t0
+        else:
+            ia, ib, ic = t2, t0, t1
+        ax, ay, az = v_idx[ia, 0], v_idx[ia, 1], v_idx[ia, 2]
+        bax, bay, baz = v_idx[ib, 0] - ax, v_idx[ib, 1] - ay, v_idx[ib, 2] - az
+        cax, cay, caz = v_idx[ic, 0] - ax, v_idx[ic, 1] - ay, v_idx[ic, 2] - az
+        base = math.sqrt(bax * bax + bay * bay + baz * baz)
+        cx = bay * caz - baz * cay
+        cy = baz * cax - bax * caz
+        cz = bax * cay - bay * cax
+        area2 = math.sqrt(cx * cx + cy * cy + cz * cz)
+        height = area2 / base if base > 0.0 else 0.0
+        n_rows = max(int(math.ceil(height / row_spacing)), 1)
+        for r in range(n_rows + 1):
+            frac = r / n_rows
+            p0x = ax + frac * cax
+            p0y = ay + frac * cay
+            p0z = az + frac * caz
+            dx = bax * (1.0 - frac)
+            dy = bay * (1.0 - frac)
+            dz = baz * (1.0 - frac)
+            n_pts = int(math.ceil((1.0 - frac) * base / along_spacing)) + 1
+            denom = max(n_pts - 1, 1)
+            for j in range(n_pts):
+                s = j / denom
+                _mark(p0x + s * dx, p0y + s * dy, p0z + s * dz, mask)
+            n += n_pts
+    return n
 
 
 @njit(cache=True, inline="always")
@@ -568,6 +575,17 @@ def _trilinear(field, ox, oy, oz, inv_h, pts, outside, tol, out):
         c0 = c00 + wy * (c01 - c00)
         c1 = c10 + wy * (c11 - c10)
         out[n] = c0 + wx * (c1 - c0)
+
+
+@njit(cache=True, nogil=True)
+def rasterise_and_flood(v_idx, faces, row_spacing, along_spacing, surface, seeds, from_boundary, free):
+    """``_rasterise_faces`` of all faces into ``surface``, then ``flood_free`` into ``free``: one
+    GIL-free call on one thread, so that a thread can run both beside Open3D's BVH build
+    (which holds the GIL on the other core). Not parallel: needs no ``_LAUNCH``. Returns
+    (samples, free voxels)."""
+    n_samples = _rasterise_faces(v_idx, faces, row_spacing, along_spacing, surface, 0, faces.shape[0])
+    n_free = flood_free(surface, seeds, from_boundary, free)
+    return n_samples, n_free
 
 
 def _one_launch_at_a_time(kernel):

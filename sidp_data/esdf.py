@@ -939,38 +939,39 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
     _check_budget(grid, config, source)
     stats.update(n_voxels=grid.n_voxels, n_faces=int(len(f)), shape=list(grid.shape))
 
-    t = time.perf_counter()
-    surface, n_samples = _rasterise_mesh(v, f, grid)
-    stats["n_surface_samples"] = n_samples
-    stats["n_surface_voxels"] = int(np.count_nonzero(surface))
-    if stats["n_surface_voxels"] == 0:
-        raise InputDataError(source, "the mesh does not intersect the ESDF grid")
-    stats["rasterise_s"] = time.perf_counter() - t
-
-    # The flood fill (a GIL-free kernel on one core) runs in a thread while this one builds
-    # Open3D's BVH, which holds the GIL on one core; ``ready`` says when the thread has its
-    # inputs (a thread that still needed the GIL would only stall the build). Rasterising there
-    # too was measured slower: three threads on two cores. Open3D works in float32: the scene
-    # and every query are placed relative to the grid origin so that far-from-origin
-    # coordinates (UTM, 1e6 m: 0.06 m ulp) keep their precision.
+    # Rasterisation and flood fill (one GIL-free kernel on one core,
+    # ``_esdf_kernels.rasterise_and_flood``) run in a thread while this one builds Open3D's BVH,
+    # which holds the GIL on the other core (measured 8-10 ms faster than rasterising on both
+    # cores first); ``ready`` says when the thread has its inputs (a thread that still needed
+    # the GIL would only stall the build). Open3D works in float32: the scene and every query
+    # are placed relative to the grid origin so that far-from-origin coordinates (UTM, 1e6 m:
+    # 0.06 m ulp) keep their precision.
     from sidp_data import _esdf_kernels as K
 
     seeds, seed_source = _seed_voxels(seeds_m, grid, source, stats)
+    v_idx, f64, _ = _rasterise_inputs(v, f, grid)
+    surface = np.zeros(grid.shape, dtype=bool)
     free = np.zeros(grid.shape, dtype=bool)
     ready = threading.Event()
 
-    def flood_job():
+    def fill_job():
         t0 = time.perf_counter()
         ready.set()
-        return K.flood_free(surface, seeds, seed_source == "boundary", free), time.perf_counter() - t0
+        counts = K.rasterise_and_flood(v_idx, f64, _ROW_SPACING_VOXELS, _ALONG_SPACING_VOXELS, surface, seeds,
+                                       seed_source == "boundary", free)
+        return counts, time.perf_counter() - t0
 
     with ThreadPoolExecutor(max_workers=1) as pool:
-        job = pool.submit(flood_job)
+        job = pool.submit(fill_job)
         ready.wait()
         t = time.perf_counter()
         scene = _open3d_scene(v - np.asarray(grid.origin_m), f, True)
         stats["bvh_s"] = time.perf_counter() - t
-        n_free, stats["flood_s"] = job.result()
+        (n_samples, n_free), stats["rasterise_flood_s"] = job.result()
+    stats["n_surface_samples"] = int(n_samples)
+    stats["n_surface_voxels"] = int(np.count_nonzero(surface))
+    if stats["n_surface_voxels"] == 0:
+        raise InputDataError(source, "the mesh does not intersect the ESDF grid")
     _check_flood(surface, seeds, seed_source, int(n_free), source, stats)
     if seed_source == "boundary" and config.closed_free_fraction > 0:
         _check_not_closed(free, surface, grid, bounds, config, source, stats, "mesh")

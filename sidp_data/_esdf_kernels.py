@@ -504,36 +504,39 @@ def nan_indices(flat):
 
 
 @njit(cache=True, nogil=True)
-def sign_rays(cand, decided, free_flat, shape, axis, step, h, overshoot):
+def sign_rays(cand, ijk, decided, tested, free_flat, shape, axis, step, h, overshoot):
     """The rays of one direction of ``sidp_data.esdf._refine_surface_sign``: for the undecided
-    candidates (flat indices ``cand``, ``decided`` bool) whose neighbour at -``step`` along
+    candidates (flat indices ``cand``, voxel indices ``ijk`` (N, 3), ``decided`` bool) whose neighbour at -``step`` along
     ``axis`` exists and is free, a ray from that neighbour's centre (pulled back by
     ``overshoot`` h) towards the candidate's centre, length h (Open3D layout: origin,
-    direction; voxel (0, 0, 0) at the coordinate origin). Returns (indices into ``cand``, rays)."""
+    direction; voxel (0, 0, 0) at the coordinate origin). ``tested`` (uint8 per candidate, bit
+    2 axis + (step == -1)) skips the rays cast before: free space only grows, so a ray once
+    cast from a free neighbour would give the same answer; the bits of the rays returned are
+    set. Returns (indices into ``cand``, rays)."""
     X, Y, Z = shape
     strides = (Y * Z, Z, 1)
     st = strides[axis]
     n_ax = shape[axis]
+    bit = np.uint8(1 << (2 * axis + (0 if step == 1 else 1)))
     sel = np.empty(cand.shape[0], dtype=np.int64)
     n = 0
     for i in range(cand.shape[0]):
-        if decided[i]:
+        if decided[i] or tested[i] & bit:
             continue
         c = cand[i]
-        coord = (c // st) % n_ax
+        coord = ijk[i, axis]
         if step == 1 and coord < 1:
             continue
         if step == -1 and coord > n_ax - 2:
             continue
         if free_flat[c - step * st]:
+            tested[i] |= bit
             sel[n] = i
             n += 1
     rays = np.zeros((n, 6), dtype=np.float32)
     for r in range(n):
-        c = cand[sel[r]]
-        ijk = (c // (Y * Z), (c // Z) % Y, c % Z)
         for a in range(3):
-            rays[r, a] = ijk[a] * h
+            rays[r, a] = ijk[sel[r], a] * h
         rays[r, axis] -= step * h * (1.0 + overshoot)
         rays[r, 3 + axis] = step * h
     return sel[:n].copy(), rays

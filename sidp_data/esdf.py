@@ -525,6 +525,8 @@ def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: Vox
     # Work on the flat indices of the surface voxels only (a few % of the grid).
     cand = np.flatnonzero(surface.reshape(-1) & ~free_flat)
     n_rays = n_flipped = rounds = 0
+    tested = np.zeros(len(cand), dtype=np.uint8)  # rays cast so far, a bit per direction
+    ijk = np.stack(np.unravel_index(cand, grid.shape), axis=1).astype(np.int32)
     for rounds in range(1, _SIGN_REFINE_ROUNDS + 1):
         if len(cand) == 0:
             break
@@ -533,7 +535,8 @@ def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: Vox
             for step in (1, -1):
                 # Candidates whose neighbour at -step along the axis is free: ray from that
                 # neighbour's centre to the candidate's centre.
-                sel, rays = K.sign_rays(cand, decided, free_flat, grid.shape, axis, step, float(h), _RAY_OVERSHOOT)
+                sel, rays = K.sign_rays(cand, ijk, decided, tested, free_flat, grid.shape, axis, step, float(h),
+                                        _RAY_OVERSHOOT)
                 if len(sel) == 0:
                     continue
                 if origin.any():
@@ -548,7 +551,7 @@ def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: Vox
         n_flipped += int(np.count_nonzero(decided))
         if not decided.any():
             break
-        cand = cand[~decided]
+        cand, ijk, tested = cand[~decided], ijk[~decided], tested[~decided]
     stats["sign_refine_rays"] = int(n_rays)
     stats["sign_refine_flipped"] = int(n_flipped)
     stats["sign_refine_rounds"] = int(rounds)

@@ -26,28 +26,29 @@ Method (``esdf_from_mesh``), chosen by measurement (``benchmarks/bench_esdf.py``
    value proven within h/2 of the exact unsigned distance d wherever d >= h (the issue's
    contract), and within h nearer than that, by bounds from exact closest points (Open3D
    ``compute_closest_points``, relative to the grid origin for float32 precision) at lattice
-   nodes. For x in a cell of nodes v with barycentric (or trilinear) weights w_v, node
-   distances d_v and closest points q_v: U = min_v |x - q_v| >= d (the q_v lie on the surface)
-   and L^2 = sum_v w_v d_v^2 - sum_v w_v |x - v|^2 <= d^2 (d^2 = |x|^2 - f with
-   f(x) = max_q 2 x.q - |q|^2 convex: Jensen). Where U - L <= h the midpoint is written; where
-   d may be below h a value within h/2 of every d >= h in [L, U] and within h of the rest is
-   written when one exists (``_esdf_kernels._estimate``). Lattices, coarse to fine: a cubic one
-   of 4 voxels (all nodes), then body-centred (BCC: cube corners and centres, the Delaunay
-   tetrahedra) ones of 4 and 2 voxels, querying only the nodes of cells that hold an open voxel
-   and reusing the coarser nodes. At the same node count the BCC lattice is nearer every voxel
-   (covering radius 0.70 against 0.87 of the cubic spacing): on the benchmark room it needs 15 %
-   fewer queries than cubic 4 + 2 lattices. Voxels holding a surface sample need no query: their
-   centre is within sqrt(3)/2 h of that sample, so sqrt(3)/4 h is within 0.433 h. The few voxels
-   left get exact queries. The rasterisation, flood fill and bound loops are compiled
-   (``sidp_data._esdf_kernels``, numba); the flood fill runs in a thread beside Open3D's BVH
-   build (which holds the GIL on one core). Measured on the benchmark room (2.4 M voxels inside
-   the room, 109k faces, 2 cores): 8.8 % of the voxels are queried as lattice nodes and 0.01 %
-   exactly; max error 0.500 voxel at d >= h. Open3D's closest-point queries (~0.5 us each,
-   0.12 s) and its BVH build (0.05 s) are most of the time; ``benchmarks/bench_esdf.py`` prints
-   the figures against Open3D ``compute_signed_distance``. Both bounds are off by about
-   (lattice spacing)^2 / distance near a plane, and the Jensen bound also near the medial axis,
-   so the 2-voxel lattice is needed within a few voxels of the surface: the query count has a
-   floor near 9 % of the voxels for this room.
+   nodes. For x in a cell of nodes v with barycentric (or trilinear) weights w_v, node distances
+   d_v and closest points q_v: U = min_v |x - q_v| >= d (the q_v lie on the surface) and L^2 =
+   sum_v w_v d_v^2 - sum_v w_v |x - v|^2 <= d^2 (d^2 = |x|^2 - f with f(x) = max_q 2 x.q - |q|^2
+   convex: Jensen). Where U - L <= h the midpoint is written; where d may be below h a value
+   within h/2 of every d >= h in [L, U] and within h of the rest is written when one exists
+   (``_esdf_kernels._estimate``). Lattices, coarse to fine: a cubic one of 4 voxels (all nodes),
+   then body-centred (BCC: cube corners and centres, the Delaunay tetrahedra) ones of 4 and 2
+   voxels, querying only the nodes of cells that hold an open voxel and reusing the coarser
+   nodes. At the same node count the BCC lattice is nearer every voxel (covering radius 0.70
+   against 0.87 of the cubic spacing): on the benchmark room it needs 15 % fewer queries than
+   cubic 4 + 2 lattices, and with the near-surface rule 33 % fewer. Voxels holding a surface
+   sample need no query: their centre is within sqrt(3)/2 h of that sample, so sqrt(3)/4 h is
+   within 0.433 h. The few voxels left get exact queries. The rasterisation, flood fill and
+   bound loops are compiled (``sidp_data._esdf_kernels``, numba); rasterisation and flood fill
+   run on one core in a thread beside Open3D's BVH build (which holds the GIL on the other).
+   Measured on the benchmark room (2.4 M voxels inside the room, 109k faces, 2 cores): 8.8 % of
+   the voxels are queried as lattice nodes and 0.01 % exactly; max error 0.500 voxel at d >= h.
+   Open3D's closest-point queries (~0.5 us each, 0.12 s) and its BVH build (0.05 s) are most of
+   the time; ``benchmarks/bench_esdf.py`` prints the figures against Open3D
+   ``compute_signed_distance``. Both bounds are off by about (lattice spacing)^2 / distance near
+   a plane, and the Jensen bound also near the medial axis, so the 2-voxel lattice is needed
+   within a few voxels of the surface: the query count has a floor near 9 % of the voxels for
+   this room.
    ``distance_method="exact"`` queries every voxel centre (~1x Open3D). Grid transforms
    were measured and miss the half-voxel contract away from the surface: the ``edt`` distance
    to the surface voxels is off by up to 0.78 voxel on the benchmark room (convex corners are

@@ -591,6 +591,29 @@ def rasterise_and_flood(v_idx, faces, row_spacing, along_spacing, surface, seeds
     return n_samples, n_free
 
 
+@njit(cache=True, nogil=True)
+def sign_candidates(surface, free):
+    """Flat indices (int64) and voxel indices ((N, 3) int32) of the surface voxels not free."""
+    X, Y, Z = surface.shape
+    s = surface.ravel()
+    f = free.ravel()
+    n = 0
+    for c in range(s.shape[0]):
+        if s[c] and not f[c]:
+            n += 1
+    cand = np.empty(n, dtype=np.int64)
+    ijk = np.empty((n, 3), dtype=np.int32)
+    n = 0
+    for c in range(s.shape[0]):
+        if s[c] and not f[c]:
+            cand[n] = c
+            ijk[n, 0] = c // (Y * Z)
+            ijk[n, 1] = (c // Z) % Y
+            ijk[n, 2] = c % Z
+            n += 1
+    return cand, ijk
+
+
 def _one_launch_at_a_time(kernel):
     """``kernel`` behind ``_LAUNCH`` (the work queue takes one parallel launch at a time)."""
 

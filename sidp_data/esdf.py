@@ -524,10 +524,9 @@ def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: Vox
     origin = np.asarray(grid.origin_m, dtype=np.float32)
     free_flat = free.reshape(-1)
     # Work on the flat indices of the surface voxels only (a few % of the grid).
-    cand = np.flatnonzero(surface.reshape(-1) & ~free_flat)
+    cand, ijk = K.sign_candidates(surface, free)
     n_rays = n_flipped = rounds = 0
     tested = np.zeros(len(cand), dtype=np.uint8)  # rays cast so far, a bit per direction
-    ijk = np.stack(np.unravel_index(cand, grid.shape), axis=1).astype(np.int32)
     for rounds in range(1, _SIGN_REFINE_ROUNDS + 1):
         if len(cand) == 0:
             break

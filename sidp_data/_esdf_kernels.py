@@ -1,12 +1,15 @@
-"""Compiled (numba) loops of ``sidp_data.esdf``: surface rasterisation and the certified bounds.
+"""Compiled (numba) loops of ``sidp_data.esdf``: surface rasterisation, the flood fill, the
+certified bounds (cubic and body-centred lattices), the surface-sign ray selection and
+trilinear sampling.
 
-Why compiled: both are per-sample / per-voxel loops with a few branches, which numpy can only
+Why compiled: these are per-sample / per-voxel loops with a few branches, which numpy can only
 express as several full-size temporaries per step (measured: 0.07 s to rasterise and 0.07 s of
-bound arithmetic on the 2.4 M-voxel benchmark room, a third of the build). The mathematics is
-documented in ``sidp_data.esdf``; these functions follow it line by line, in float64.
+bound arithmetic on the 2.4 M-voxel benchmark room, a third of the build); scipy's
+``ndimage.label`` holds the GIL, so it could not run beside Open3D's BVH build. The
+mathematics is documented in ``sidp_data.esdf``; these functions follow it line by line.
 
 ``cache=True`` keeps the machine code next to this file, so only the first process on a
-machine pays the compilation (a few seconds).
+machine pays the compilation (about 15 s).
 """
 
 from __future__ import annotations

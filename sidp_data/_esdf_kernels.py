@@ -516,7 +516,7 @@ def sign_rays(cand, ijk, decided, tested, free_flat, shape, axis, step, h, overs
     2 axis + (step == -1)) skips the rays cast before: free space only grows, so a ray once
     cast from a free neighbour would give the same answer; the bits of the rays returned are
     set. Returns (indices into ``cand``, rays)."""
-    X, Y, Z = shape
+    _, Y, Z = shape
     strides = (Y * Z, Z, 1)
     st = strides[axis]
     n_ax = shape[axis]

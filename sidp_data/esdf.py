@@ -473,8 +473,11 @@ def _flood_free(surface: np.ndarray, grid: VoxelGrid, seeds_m, source, stats: di
 
 
 def _check_not_closed(free: np.ndarray, surface: np.ndarray, grid: VoxelGrid, bounds_m: np.ndarray,
-                      config: EsdfConfig, source, stats: dict, what: str) -> None:
-    """Raise when boundary seeding leaves the inside of a closed building occupied."""
+                      config: EsdfConfig, seed_source: str, source, stats: dict, what: str) -> None:
+    """Raise when boundary seeding leaves the inside of a closed building occupied (only for
+    ``seed_source`` "boundary", and unless ``config.closed_free_fraction`` is 0)."""
+    if seed_source != "boundary" or config.closed_free_fraction <= 0:
+        return
     lo = np.clip(np.ceil(grid.world_to_index(bounds_m[0:1])[0]).astype(np.int64), 0, np.asarray(grid.shape) - 1)
     hi = np.clip(np.floor(grid.world_to_index(bounds_m[1:2])[0]).astype(np.int64), 0, np.asarray(grid.shape) - 1)
     box = free[lo[0] : hi[0] + 1, lo[1] : hi[1] + 1, lo[2] : hi[2] + 1]
@@ -504,8 +507,7 @@ def _free_space(surface: np.ndarray, grid: VoxelGrid, seeds_m, bounds_m: np.ndar
     """Flood fill from the seeds (or the boundary), refusing a closed source seeded from outside."""
     t = time.perf_counter()
     free, seed_source = _flood_free(surface, grid, seeds_m, source, stats)
-    if seed_source == "boundary" and config.closed_free_fraction > 0:
-        _check_not_closed(free, surface, grid, bounds_m, config, source, stats, what)
+    _check_not_closed(free, surface, grid, bounds_m, config, seed_source, source, stats, what)
     stats["flood_s"] = time.perf_counter() - t
     return free, seed_source
 
@@ -762,7 +764,9 @@ def _certified_bcc(closest, shape: tuple, h: float, s: int, out: np.ndarray, sta
 
     need_c, need_m = need
     tab_w, tab_kind, tab_di, tab_e, tab_E = _bcc_tables(s, h)
-    cq, cd2, known_c = corners["corner_q"], corners["corner_d2"], corners["corner_known"].copy()
+    # The level's own corner arrays (fresh from ``_finer_corners`` or the cubic level): filled
+    # and marked known in place.
+    cq, cd2, known_c = corners["corner_q"], corners["corner_d2"], corners["corner_known"]
     flat_c, flat_m, pos = K.node_positions(need_c, known_c, need_m, s)
     mq = np.empty(need_m.shape + (3,), dtype=np.float32)  # read only where queried (``need_m``)
     md2 = np.empty(need_m.shape, dtype=np.float32)
@@ -976,8 +980,7 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
     if stats["n_surface_voxels"] == 0:
         raise InputDataError(source, "the mesh does not intersect the ESDF grid")
     _check_flood(surface, seeds, seed_source, int(n_free), source, stats)
-    if seed_source == "boundary" and config.closed_free_fraction > 0:
-        _check_not_closed(free, surface, grid, bounds, config, source, stats, "mesh")
+    _check_not_closed(free, surface, grid, bounds, config, seed_source, source, stats, "mesh")
 
     t = time.perf_counter()
     local = _local_grid(grid)

@@ -141,8 +141,10 @@ def _estimate(lo, up, h, slack):
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _certify_blocks(out, q_rel, d2, s, h, slack, centre_mask, need_centre):
-    """Fill the NaN voxels of ``out`` whose distance two bounds pin to within h/2 (in place).
+def _certify_blocks(out, surface, surface_value, q_rel, d2, s, h, slack, centre_mask, need_centre):
+    """Write every voxel of ``out`` (X, Y, Z) float32, the first pass (``out`` may hold
+    anything before): ``surface_value`` where ``surface`` is set, the distance where two
+    bounds pin it (below), NaN (open) elsewhere.
 
     Lattice of spacing ``s`` voxels; node (a, b, c) sits at voxel (a s, b s, c s). ``q_rel``
     (nx, ny, nz, 3) float32: closest point minus node position, metres; ``d2`` (nx, ny, nz)
@@ -162,12 +164,13 @@ def _certify_blocks(out, q_rel, d2, s, h, slack, centre_mask, need_centre):
     nbx = q_rel.shape[0] - 1
     written = np.zeros(nbx, dtype=np.int64)
     for bx in prange(nbx):
-        written[bx] = _certify_slab(out, q_rel, d2, s, h, slack, bx, centre_mask, need_centre)
+        written[bx] = _certify_slab(out, surface, surface_value, q_rel, d2, s, h, slack, bx, centre_mask,
+                                    need_centre)
     return written.sum()
 
 
 @njit(cache=True)
-def _certify_slab(out, q_rel, d2, s, h, slack, bx, centre_mask, need_centre):
+def _certify_slab(out, surface, surface_value, q_rel, d2, s, h, slack, bx, centre_mask, need_centre):
     """``certify_blocks`` for the blocks of one x index ``bx``; returns the voxels written.
 
     Corner c = 4 cx + 2 cy + cz. The sums over corners are hoisted out of the voxel loops: the
@@ -227,7 +230,8 @@ def _certify_slab(out, q_rel, d2, s, h, slack, bx, centre_mask, need_centre):
                         zk = z0 + k
                         if zk >= Z:
                             break
-                        if not math.isnan(out[xi, yj, zk]):
+                        if surface[xi, yj, zk]:
+                            out[xi, yj, zk] = surface_value
                             continue
                         tz = k / s
                         oz = k * h
@@ -239,8 +243,8 @@ def _certify_slab(out, q_rel, d2, s, h, slack, bx, centre_mask, need_centre):
                         lo = math.sqrt(lo2) if lo2 > 0.0 else 0.0
                         up = math.sqrt(u2)
                         est = _estimate(lo, up, h, slack)
+                        out[xi, yj, zk] = est
                         if not math.isnan(est):
-                            out[xi, yj, zk] = est
                             n_w += 1
                         else:
                             mask |= centre_mask[(i * s + j) * s + k]
@@ -278,75 +282,112 @@ def _mark_need(bx, by, bz, t, tab_w, tab_kind, tab_di, need_corner, need_centre)
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _certify_bcc(out, s, tab_w, tab_kind, tab_di, tab_e, tab_E, cq, cd2, mq, md2, h, slack, ns, n_wt, n_kind, n_di,
-                 n_need_c, n_need_m):
+def _certify_bcc(out, s, tab_w, tab_lid, tab_e, tab_E, cq, cd2, mq, md2, h, slack, ns, n_wt, n_kind, n_di, n_need_c,
+                 n_need_m):
     """Fill the NaN voxels of ``out`` whose BCC-tetrahedron bounds are within h (in place).
 
     ``cq``/``cd2``: corner nodes' closest point minus node position (metres) and squared
     distance; ``mq``/``md2``: the centre nodes'. The bounds are ``_certify_slab``'s over the
     tetrahedron's vertices v with barycentric weights w_v: U = min_v |x - q_v|,
-    L^2 = sum_v w_v d_v^2 - E. A voxel left open marks its nodes in the BCC level of spacing
-    ``ns`` (``_mark_need``; ``ns`` 0: none). Returns the number of voxels written.
+    L^2 = sum_v w_v d_v^2 - E. ``tab_lid``: per offset and vertex, the node among the cube's 15
+    (``_bcc_cube_nodes``). A voxel left open marks its nodes in the BCC level of spacing ``ns``
+    (``_mark_need``; ``ns`` 0: none). Parallel over x-slabs of cubes. Returns the number of
+    voxels written.
     """
-    written = np.zeros(out.shape[0], dtype=np.int64)
-    for xi in prange(out.shape[0]):
-        written[xi] = _certify_bcc_slice(out, s, tab_w, tab_kind, tab_di, tab_e, tab_E, cq, cd2, mq, md2, h,
-                                         slack, xi, ns, n_wt, n_kind, n_di, n_need_c, n_need_m)
+    nbx = -(-out.shape[0] // s)
+    written = np.zeros(nbx, dtype=np.int64)
+    for bx in prange(nbx):
+        written[bx] = _certify_bcc_slab(out, s, tab_w, tab_lid, tab_e, tab_E, cq, cd2, mq, md2, h, slack, bx, ns,
+                                        n_wt, n_kind, n_di, n_need_c, n_need_m)
     return written.sum()
 
 
+@njit(cache=True, inline="always")
+def _bcc_cube_nodes(cq, cd2, mq, md2, bx, by, bz, lq, ld):
+    """Copy the 15 nodes of BCC cube (bx, by, bz) into ``lq`` (15, 3) / ``ld`` (15,): its 8
+    corners (4 cx + 2 cy + cz), its centre (8) and the centres beside it (9 + 2 a: +1 along
+    axis a, 10 + 2 a: -1). Centre arrays are indexed cube + 1. Nodes no voxel of the cube uses
+    may hold anything (never read)."""
+    for c in range(8):
+        i, j, k = bx + (c >> 2), by + ((c >> 1) & 1), bz + (c & 1)
+        lq[c, 0], lq[c, 1], lq[c, 2] = cq[i, j, k, 0], cq[i, j, k, 1], cq[i, j, k, 2]
+        ld[c] = cd2[i, j, k]
+    for n in range(7):
+        i, j, k = bx + 1, by + 1, bz + 1
+        if n > 0:
+            a = (n - 1) // 2
+            step = 1 if n % 2 == 1 else -1
+            if a == 0:
+                i += step
+            elif a == 1:
+                j += step
+            else:
+                k += step
+        lq[8 + n, 0], lq[8 + n, 1], lq[8 + n, 2] = mq[i, j, k, 0], mq[i, j, k, 1], mq[i, j, k, 2]
+        ld[8 + n] = md2[i, j, k]
+
+
 @njit(cache=True)
-def _certify_bcc_slice(out, s, tab_w, tab_kind, tab_di, tab_e, tab_E, cq, cd2, mq, md2, h, slack, xi, ns, n_wt,
-                       n_kind, n_di, n_need_c, n_need_m):
-    """``_certify_bcc`` for the voxels of x index ``xi``; returns the voxels written. Cube
-    indices and offsets along z advance by counting (no division per voxel)."""
-    _, Y, Z = out.shape
-    bx, tx = xi // s, xi % s
+def _certify_bcc_slab(out, s, tab_w, tab_lid, tab_e, tab_E, cq, cd2, mq, md2, h, slack, bx, ns, n_wt, n_kind, n_di,
+                      n_need_c, n_need_m):
+    """``_certify_bcc`` for the cubes of x index ``bx``; returns the voxels written. A cube's
+    nodes are gathered once, when it holds an open voxel."""
+    X, Y, Z = out.shape
+    nby, nbz = -(-Y // s), -(-Z // s)
     m = max(ns, 1)
-    nbx, ntx = xi // m, xi % m
+    lq = np.empty((15, 3))
+    ld = np.empty(15)
+    x0 = bx * s
+    x1 = min(X, x0 + s)
     n_w = 0
-    for yj in range(Y):
-        by, ty = yj // s, yj % s
-        nby, nty = yj // m, yj % m
-        t_xy = (tx * s + ty) * s
-        nt_xy = (ntx * m + nty) * m
-        bz, tz, nbz, ntz = 0, -1, 0, -1
-        for zk in range(Z):
-            tz += 1
-            if tz == s:
-                tz = 0
-                bz += 1
-            ntz += 1
-            if ntz == m:
-                ntz = 0
-                nbz += 1
-            if not math.isnan(out[xi, yj, zk]):
+    for by in range(nby):
+        y0 = by * s
+        y1 = min(Y, y0 + s)
+        for bz in range(nbz):
+            z0 = bz * s
+            z1 = min(Z, z0 + s)
+            open_ = False
+            for xi in range(x0, x1):
+                for yj in range(y0, y1):
+                    for zk in range(z0, z1):
+                        if math.isnan(out[xi, yj, zk]):
+                            open_ = True
+                            break
+                    if open_:
+                        break
+                if open_:
+                    break
+            if not open_:
                 continue
-            t = t_xy + tz
-            u2 = np.inf
-            l2 = -tab_E[t]
-            for v in range(4):
-                w = tab_w[t, v]
-                if w <= 0.0:
-                    continue
-                i0, i1, i2 = bx + tab_di[t, v, 0], by + tab_di[t, v, 1], bz + tab_di[t, v, 2]
-                if tab_kind[t, v] == 0:
-                    q0, q1, q2, dv = mq[i0, i1, i2, 0], mq[i0, i1, i2, 1], mq[i0, i1, i2, 2], md2[i0, i1, i2]
-                else:
-                    q0, q1, q2, dv = cq[i0, i1, i2, 0], cq[i0, i1, i2, 1], cq[i0, i1, i2, 2], cd2[i0, i1, i2]
-                l2 += w * dv
-                f0 = tab_e[t, v, 0] - q0
-                f1 = tab_e[t, v, 1] - q1
-                f2 = tab_e[t, v, 2] - q2
-                u2 = min(u2, f0 * f0 + f1 * f1 + f2 * f2)
-            lo = math.sqrt(l2) if l2 > 0.0 else 0.0
-            up = math.sqrt(u2)
-            est = _estimate(lo, up, h, slack)
-            if not math.isnan(est):
-                out[xi, yj, zk] = est
-                n_w += 1
-            elif ns > 0:
-                _mark_need(nbx, nby, nbz, nt_xy + ntz, n_wt, n_kind, n_di, n_need_c, n_need_m)
+            _bcc_cube_nodes(cq, cd2, mq, md2, bx, by, bz, lq, ld)
+            for xi in range(x0, x1):
+                for yj in range(y0, y1):
+                    t_xy = ((xi - x0) * s + (yj - y0)) * s
+                    for zk in range(z0, z1):
+                        if not math.isnan(out[xi, yj, zk]):
+                            continue
+                        t = t_xy + zk - z0
+                        u2 = np.inf
+                        l2 = -tab_E[t]
+                        for v in range(4):
+                            w = tab_w[t, v]
+                            if w <= 0.0:
+                                continue
+                            n = tab_lid[t, v]
+                            l2 += w * ld[n]
+                            f0 = tab_e[t, v, 0] - lq[n, 0]
+                            f1 = tab_e[t, v, 1] - lq[n, 1]
+                            f2 = tab_e[t, v, 2] - lq[n, 2]
+                            u2 = min(u2, f0 * f0 + f1 * f1 + f2 * f2)
+                        lo = math.sqrt(l2) if l2 > 0.0 else 0.0
+                        up = math.sqrt(u2)
+                        est = _estimate(lo, up, h, slack)
+                        if not math.isnan(est):
+                            out[xi, yj, zk] = est
+                            n_w += 1
+                        elif ns > 0:
+                            _mark_need(xi // m, yj // m, zk // m, ((xi % m) * m + yj % m) * m + zk % m, n_wt, n_kind,
+                                       n_di, n_need_c, n_need_m)
     return n_w
 
 

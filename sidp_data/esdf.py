@@ -608,9 +608,11 @@ def _query_nodes(closest, pos_vox: np.ndarray, h: float) -> tuple[np.ndarray, np
     return rel, np.einsum("ij,ij->i", rel, rel)
 
 
-def _certified_cubic(closest, shape: tuple, h: float, s: int, out: np.ndarray, stats: dict,
+def _certified_cubic(closest, shape: tuple, h: float, s: int, out: np.ndarray, surface: np.ndarray, stats: dict,
                      need_centre: np.ndarray) -> tuple:
-    """Fill the NaN voxels of ``out`` whose distance the bounds of a cubic lattice pin down.
+    """Write every voxel of ``out``: the surface voxels' value at ``surface`` (see
+    ``_certified_distance``), the distance where the bounds of a cubic lattice pin it down, NaN
+    elsewhere.
 
     Exact closest points ``q_c`` are queried at every node of the lattice of spacing ``s``
     voxels. For a voxel x in a block with corners c (trilinear weights w_c):
@@ -635,7 +637,8 @@ def _certified_cubic(closest, shape: tuple, h: float, s: int, out: np.ndarray, s
     stats["n_node_queries"] += len(ijk)
     q = rel.reshape(nn + [3])
     d2 = dd.reshape(nn)
-    K.certify_blocks(out, q, d2, s, float(h), _CERT_SLACK_M, _bcc_centre_masks(s, h), need_centre)
+    K.certify_blocks(out, surface, np.float32(_SURFACE_VOXEL_DISTANCE_VOXELS * h), q, d2, s, float(h), _CERT_SLACK_M,
+                     _bcc_centre_masks(s, h), need_centre)
     return q, d2
 
 
@@ -718,6 +721,25 @@ def _bcc_tables(s: int, h: float) -> tuple:
 
 
 @functools.lru_cache(maxsize=16)
+def _bcc_local_ids(s: int, h: float) -> np.ndarray:
+    """(s^3, 4) int64: per offset and vertex of ``_bcc_tables``, the node among the 15 of the
+    voxel's cube (``_esdf_kernels._bcc_cube_nodes``): corner (cx, cy, cz) -> 4 cx + 2 cy + cz,
+    the cube's centre -> 8, the centre at +1 / -1 along axis a -> 9 + 2 a / 10 + 2 a."""
+    _, kind, di, _, _ = _bcc_tables(s, h)
+    out = np.empty(kind.shape, dtype=np.int64)
+    for t in range(s**3):
+        for v in range(4):
+            d = di[t, v]
+            if kind[t, v] == 1:
+                out[t, v] = 4 * d[0] + 2 * d[1] + d[2]
+                continue
+            off = d - 1
+            nz = np.flatnonzero(off)
+            out[t, v] = 8 if len(nz) == 0 else 9 + 2 * int(nz[0]) + (0 if off[nz[0]] > 0 else 1)
+    return out
+
+
+@functools.lru_cache(maxsize=16)
 def _bcc_centre_masks(s: int, h: float) -> np.ndarray:
     """(s^3,) int64: per offset in a cube, the centre nodes its BCC tetrahedron uses with weight
     > 0 as bits (``_esdf_kernels.certify_blocks``): bit 0 the cube's own centre, bit 1 + 2 a the
@@ -763,7 +785,7 @@ def _certified_bcc(closest, shape: tuple, h: float, s: int, out: np.ndarray, sta
     from sidp_data import _esdf_kernels as K
 
     need_c, need_m = need
-    tab_w, tab_kind, tab_di, tab_e, tab_E = _bcc_tables(s, h)
+    tab_w, _, _, tab_e, tab_E = _bcc_tables(s, h)
     # The level's own corner arrays (fresh from ``_finer_corners`` or the cubic level): filled
     # and marked known in place.
     cq, cd2, known_c = corners["corner_q"], corners["corner_d2"], corners["corner_known"]
@@ -774,7 +796,7 @@ def _certified_bcc(closest, shape: tuple, h: float, s: int, out: np.ndarray, sta
         rel, dd = _query_nodes(closest, pos, h)  # one query for the level
         K.scatter_nodes(flat_c, flat_m, rel, dd, cq, cd2, mq, md2)
     stats["n_node_queries"] += len(pos)
-    K.certify_bcc(out, s, tab_w, tab_kind, tab_di, tab_e, tab_E, cq, cd2, mq, md2, float(h), _CERT_SLACK_M, *nxt)
+    K.certify_bcc(out, s, tab_w, _bcc_local_ids(s, h), tab_e, tab_E, cq, cd2, mq, md2, float(h), _CERT_SLACK_M, *nxt)
     return {"corner_q": cq, "corner_d2": cd2, "corner_known": known_c,
             "centre_q": mq, "centre_d2": md2, "centre_known": need_m}
 
@@ -794,17 +816,17 @@ def _certified_distance(closest, unsigned_query, grid: VoxelGrid, stats: dict,
     from sidp_data import _esdf_kernels as K
 
     h = grid.voxel_size_m
-    out = np.full(grid.shape, np.nan, dtype=np.float32)
-    if surface is not None:
-        np.copyto(out, np.float32(_SURFACE_VOXEL_DISTANCE_VOXELS * h), where=surface)
-        stats["n_surface_certified"] = int(np.count_nonzero(surface))
+    out = np.empty(grid.shape, dtype=np.float32)  # every voxel written by the cubic level
+    if surface is None:
+        surface = np.zeros(grid.shape, dtype=bool)
+    stats["n_surface_certified"] = int(np.count_nonzero(surface))
     stats["n_node_queries"] = 0
     levels = _CERT_LEVELS
     for a, b in zip(levels, levels[1:]):
         if a != 2 * b:
             raise ValueError(f"_CERT_LEVELS must halve from level to level, got {levels}")
     nxt = _next_level(grid.shape, h, levels[0])
-    q, d2 = _certified_cubic(closest, grid.shape, h, levels[0], out, stats, nxt[-1])
+    q, d2 = _certified_cubic(closest, grid.shape, h, levels[0], out, surface, stats, nxt[-1])
     level = {"corner_q": q, "corner_d2": d2, "corner_known": np.ones(d2.shape, dtype=bool)}
     for i, s in enumerate(levels):
         if i:

@@ -626,13 +626,14 @@ def _trilinear(field, ox, oy, oz, inv_h, pts, outside, tol, out):
 
 @njit(cache=True, nogil=True)
 def rasterise_and_flood(v_idx, faces, row_spacing, along_spacing, surface, seeds, from_boundary, free):
-    """``_rasterise_faces`` of all faces into ``surface``, then ``flood_free`` into ``free``: one
-    GIL-free call on one thread, so that a thread can run both beside Open3D's BVH build
-    (which holds the GIL on the other core). Not parallel: needs no ``_LAUNCH``. Returns
-    (samples, free voxels)."""
+    """``_rasterise_faces`` of all faces into ``surface``, ``flood_free`` into ``free``, then
+    ``sign_candidates``: one GIL-free call on one thread, so that a thread can run it all beside
+    Open3D's BVH build (which holds the GIL on the other core). Not parallel: needs no
+    ``_LAUNCH``. Returns (samples, free voxels, candidate flat indices, their voxel indices)."""
     n_samples = _rasterise_faces(v_idx, faces, row_spacing, along_spacing, surface, 0, faces.shape[0])
     n_free = flood_free(surface, seeds, from_boundary, free)
-    return n_samples, n_free
+    cand, ijk = sign_candidates(surface, free)
+    return n_samples, n_free, cand, ijk
 
 
 @njit(cache=True, nogil=True)

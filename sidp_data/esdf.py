@@ -512,11 +512,13 @@ def _free_space(surface: np.ndarray, grid: VoxelGrid, seeds_m, bounds_m: np.ndar
     return free, seed_source
 
 
-def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: VoxelGrid, stats: dict) -> None:
+def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: VoxelGrid, stats: dict,
+                         candidates: tuple | None = None) -> None:
     """Mark free the surface voxels whose centre a free neighbour sees without crossing a triangle.
 
     In place on ``free``. Only surface voxels change, so a wrong ray test can move the sign by
     at most the surface shell (< 1 voxel of distance), never open a path into an obstacle.
+    ``candidates``: ``_esdf_kernels.sign_candidates(surface, free)`` if already computed.
     """
     import open3d as o3d
 
@@ -526,7 +528,7 @@ def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: Vox
     origin = np.asarray(grid.origin_m, dtype=np.float32)
     free_flat = free.reshape(-1)
     # Work on the flat indices of the surface voxels only (a few % of the grid).
-    cand, ijk = K.sign_candidates(surface, free)
+    cand, ijk = K.sign_candidates(surface, free) if candidates is None else candidates
     n_rays = n_flipped = rounds = 0
     tested = np.zeros(len(cand), dtype=np.uint8)  # rays cast so far, a bit per direction
     for rounds in range(1, _SIGN_REFINE_ROUNDS + 1):
@@ -968,8 +970,8 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
     _check_budget(grid, config, source)
     stats.update(n_voxels=grid.n_voxels, n_faces=int(len(f)), shape=list(grid.shape))
 
-    # Rasterisation and flood fill (one GIL-free kernel on one core,
-    # ``_esdf_kernels.rasterise_and_flood``) run in a thread while this one builds Open3D's BVH,
+    # Rasterisation, flood fill and the sign-refinement candidates (one GIL-free kernel on one
+    # core, ``_esdf_kernels.rasterise_and_flood``) run in a thread while this one builds Open3D's BVH,
     # which holds the GIL on the other core (measured 8-10 ms faster than rasterising on both
     # cores first); ``ready`` says when the thread has its inputs (a thread that still needed
     # the GIL would only stall the build). Open3D works in float32: the scene and every query
@@ -996,7 +998,7 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
         t = time.perf_counter()
         scene = _open3d_scene(v - np.asarray(grid.origin_m), f, True)
         stats["bvh_s"] = time.perf_counter() - t
-        (n_samples, n_free), stats["rasterise_flood_s"] = job.result()
+        (n_samples, n_free, *candidates), stats["rasterise_flood_s"] = job.result()
     stats["n_surface_samples"] = int(n_samples)
     stats["n_surface_voxels"] = int(np.count_nonzero(surface))
     if stats["n_surface_voxels"] == 0:
@@ -1006,7 +1008,7 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
 
     t = time.perf_counter()
     local = _local_grid(grid)
-    _refine_surface_sign(free, surface, scene, local, stats)
+    _refine_surface_sign(free, surface, scene, local, stats, tuple(candidates))
     stats["sign_refine_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -6,9 +6,10 @@ coincident and overlapping faces, like converted scene meshes). A seed point ins
 stands for a robot start pose. Two grids at 0.05 m: the default one around the mesh (0.5 m
 margin, 4.3 M voxels) and the room's inside (200 x 200 x 60 = 2.4 M voxels).
 
-Printed per grid: end-to-end time and voxels/s of ``esdf_from_mesh`` (default exact mode and
-a band mode), Open3D ``compute_signed_distance`` over the same voxel centres in the same run
-and the speed ratio, accuracy against Open3D ``compute_distance`` (exact unsigned distance) at
+Printed per grid: end-to-end time and voxels/s of ``esdf_from_mesh`` (the default certified
+mode, the exact mode and a band mode), Open3D ``compute_signed_distance`` over the same voxel
+centres in the same run (runs interleaved; best and, for the default, median) and the speed
+ratio, accuracy against Open3D ``compute_distance`` (exact unsigned distance) at
 voxels at least one voxel from the surface, sign disagreements of Open3D's ray parity with the
 flood fill, peak memory per voxel (tracemalloc: numpy arrays; ru_maxrss: the process, Open3D
 included), and ``sample_trilinear`` points/s.
@@ -90,6 +91,23 @@ def best_of(n, fn):
     return best, out
 
 
+def interleaved(n, fns: dict) -> dict:
+    """``best_of`` for several functions whose runs take turns (a, b, c, a, b, c, ...), so that a
+    slow phase of the shared machine slows them alike and their ratios stay fair. Returns
+    name -> (best time, median time, output of the best run)."""
+    times = {k: [] for k in fns}
+    out = {}
+    for _ in range(n):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            o = fn()
+            dt = time.perf_counter() - t
+            if not times[k] or dt < min(times[k]):
+                out[k] = o
+            times[k].append(dt)
+    return {k: (min(ts), float(np.median(ts)), out[k]) for k, ts in times.items()}
+
+
 def _memory_child(fn, conn):
     # ru_maxrss is a high-water mark: a forked child starts at the parent's resident size, so
     # its increase is this call's peak, with Open3D's own (C++) allocations included.
@@ -141,25 +159,30 @@ def bench_grid(name, v, f, grid, repeat, band_voxels):
         print(f"peak memory ({label} mode): tracemalloc {mem[label][0] / grid.n_voxels:.1f} B/voxel, "
               f"ru_maxrss increase {mem[label][1] / grid.n_voxels:.1f} B/voxel (Open3D included)")
 
-    t_exact, res = best_of(repeat, lambda: esdf_from_mesh(v, f, exact_cfg, seeds_m=SEED_M, grid=grid))
-    t_cert, res_cert = best_of(repeat, lambda: esdf_from_mesh(v, f, cert_cfg, seeds_m=SEED_M, grid=grid))
-    t_band, res_band = best_of(repeat, lambda: esdf_from_mesh(v, f, band_cfg, seeds_m=SEED_M, grid=grid))
-
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
     centres = o3d.core.Tensor(grid.centers().reshape(-1, 3))
-    t_o3d, sdf_o3d = best_of(repeat, lambda: scene.compute_signed_distance(centres).numpy().reshape(grid.shape))
+    runs = interleaved(repeat, {
+        "exact": lambda: esdf_from_mesh(v, f, exact_cfg, seeds_m=SEED_M, grid=grid),
+        "certified": lambda: esdf_from_mesh(v, f, cert_cfg, seeds_m=SEED_M, grid=grid),
+        "band": lambda: esdf_from_mesh(v, f, band_cfg, seeds_m=SEED_M, grid=grid),
+        "open3d": lambda: scene.compute_signed_distance(centres).numpy().reshape(grid.shape),
+    })
+    (t_exact, _, res), (t_cert, med_cert, res_cert) = runs["exact"], runs["certified"]
+    (t_band, _, res_band), (t_o3d, med_o3d, sdf_o3d) = runs["band"], runs["open3d"]
     d_exact = scene.compute_distance(centres).numpy().reshape(grid.shape)
 
     st = res.stats
     sc = res_cert.stats
     print(f"esdf_from_mesh certified (default): {t_cert:.3f} s = {grid.n_voxels / t_cert / 1e6:.1f} M voxels/s "
           f"[{sc['n_node_queries'] / grid.n_voxels:.1%} lattice nodes + {sc['n_exact_queries'] / grid.n_voxels:.1%} "
-          f"voxels exact; rasterise + flood {sc['rasterise_flood_s']:.3f} beside Open3D BVH "
+          f"voxels exact; rasterise + flood thread {sc['rasterise_flood_s']:.3f} beside Open3D BVH "
           f"{sc['bvh_s']:.3f}, "
-          f"sign refine {sc['sign_refine_s']:.3f}, distance {sc['distance_s']:.3f} s]")
+          f"sign refine {sc['sign_refine_s']:.3f}, distance {sc['distance_s']:.3f} s]; median of "
+          f"{repeat} runs {med_cert:.3f} s = {grid.n_voxels / med_cert / 1e6:.1f} M voxels/s, "
+          f"{med_o3d / med_cert:.2f}x Open3D's median")
     print(f"esdf_from_mesh exact: {t_exact:.3f} s = {grid.n_voxels / t_exact / 1e6:.1f} M voxels/s "
-          f"[rasterise + flood {st['rasterise_flood_s']:.3f} beside Open3D BVH {st['bvh_s']:.3f}, "
+          f"[rasterise + flood thread {st['rasterise_flood_s']:.3f} beside Open3D BVH {st['bvh_s']:.3f}, "
           f"sign refine {st['sign_refine_s']:.3f}, "
           f"distance {st['distance_s']:.3f} s]")
     sb = res_band.stats

@@ -998,6 +998,7 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
         t = time.perf_counter()
         scene = _open3d_scene(v - np.asarray(grid.origin_m), f, True)
         stats["bvh_s"] = time.perf_counter() - t
+        # The thread's time includes its wait for the GIL to return (until the build ends).
         (n_samples, n_free, *candidates), stats["rasterise_flood_s"] = job.result()
     stats["n_surface_samples"] = int(n_samples)
     stats["n_surface_voxels"] = int(np.count_nonzero(surface))
@@ -1009,6 +1010,7 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
     t = time.perf_counter()
     local = _local_grid(grid)
     _refine_surface_sign(free, surface, scene, local, stats, tuple(candidates))
+    del candidates
     stats["sign_refine_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -639,6 +639,30 @@ def test_bcc_tables_are_the_delaunay_tetrahedra(s):
                 assert np.isclose(np.linalg.norm(a - b), np.sqrt(3) * s / 2)
 
 
+
+@pytest.mark.parametrize("s", [2, 4, 6])
+def test_bcc_cube_node_ids_name_the_table_nodes(s):
+    # The certify kernel reads a voxel's tetrahedron from its cube's 15 gathered nodes; each id
+    # must name the node at the position the (kind, index) tables give.
+    from sidp_data.esdf import _bcc_local_ids, _bcc_tables
+
+    w, kind, di, _, _ = _bcc_tables(s, H)
+    lid = _bcc_local_ids(s, H)
+    hs = s // 2
+    # Positions (voxels, cube 0) of the 15 gathered nodes, as ``_bcc_cube_nodes`` copies them.
+    local = [np.array([c >> 2, (c >> 1) & 1, c & 1]) * s for c in range(8)] + [np.full(3, hs)]
+    for a in range(3):
+        for step in (1, -1):
+            p = np.full(3, hs)
+            p[a] += step * s
+            local.append(p)
+    local = np.array(local)
+    for t in range(s**3):
+        pos = np.where(kind[t][:, None] == 0, (di[t] - 1) * s + hs, di[t] * s)
+        for v in range(4):
+            if w[t, v] > 0:
+                assert np.array_equal(local[lid[t, v]], pos[v]), (t, v)
+
 def test_flood_fill_matches_scipy_label():
     from sidp_data import _esdf_kernels as K
 

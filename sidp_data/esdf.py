@@ -1000,6 +1000,7 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
         stats["bvh_s"] = time.perf_counter() - t
         # The thread's time includes its wait for the GIL to return (until the build ends).
         (n_samples, n_free, *candidates), stats["rasterise_flood_s"] = job.result()
+        del job  # it holds the result, candidates included, as long as it lives
     stats["n_surface_samples"] = int(n_samples)
     stats["n_surface_voxels"] = int(np.count_nonzero(surface))
     if stats["n_surface_voxels"] == 0:

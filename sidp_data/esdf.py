@@ -39,8 +39,10 @@ Method (``esdf_from_mesh``), chosen by measurement (``benchmarks/bench_esdf.py``
    cubic 4 + 2 lattices, and with the near-surface rule 33 % fewer. Voxels holding a surface
    sample need no query: their centre is within sqrt(3)/2 h of that sample, so sqrt(3)/4 h is
    within 0.433 h. The few voxels left get exact queries. The rasterisation, flood fill and
-   bound loops are compiled (``sidp_data._esdf_kernels``, numba); rasterisation and flood fill
-   run on one core in a thread beside Open3D's BVH build (which holds the GIL on the other).
+   bound loops are compiled (``sidp_data._esdf_kernels``, numba); rasterisation, flood fill and
+   the sign-test candidates run on one core in a thread beside Open3D's BVH build (which holds
+   the GIL and builds on one core only, at any ``nthreads``; the thread needs about half its
+   0.05 s).
    Measured on the benchmark room (2.4 M voxels inside the room, 109k faces, 2 cores): 8.8 % of
    the voxels are queried as lattice nodes and 0.01 % exactly; max error 0.500 voxel at d >= h.
    Open3D's closest-point queries (~0.5 us each, 0.12 s) and its BVH build (0.05 s) are most of
@@ -48,7 +50,11 @@ Method (``esdf_from_mesh``), chosen by measurement (``benchmarks/bench_esdf.py``
    ``compute_signed_distance``. Both bounds are off by about (lattice spacing)^2 / distance near
    a plane, and the Jensen bound also near the medial axis, so the 2-voxel lattice is needed
    within a few voxels of the surface: the query count has a floor near 9 % of the voxels for
-   this room.
+   this room. Measured and dropped as replacements for Open3D's queries near the surface: a
+   compiled scan of the lattice nodes near each face and a compiled uniform-grid search of the
+   faces near each node (0.75-1 us per node against Open3D's 0.5 us: fine tessellation puts
+   hundreds of faces near some nodes), FCPW (as fast, but its results come back as Python
+   objects) and libigl's AABB tree (2x slower).
    ``distance_method="exact"`` queries every voxel centre (~1x Open3D). Grid transforms
    were measured and miss the half-voxel contract away from the surface: the ``edt`` distance
    to the surface voxels is off by up to 0.78 voxel on the benchmark room (convex corners are

@@ -474,61 +474,83 @@ def flood_free(surface, seeds, from_boundary, free):
     return n
 
 
-@njit(cache=True, nogil=True)
-def node_positions(need_corner, known_corner, need_centre, s):
+@njit(cache=True, parallel=True, nogil=True)
+def _node_positions(need_corner, known_corner, need_centre, s, h):
     """The BCC nodes to query: corners needed and not known, then centres needed. Returns their
-    flat indices in their arrays and (N, 3) int64 voxel positions (corner index i: i s; centre
-    index m: (m - 1) s + s/2). Marks the corners known."""
+    flat indices in their arrays and their positions ((N, 3) float32 metres from voxel 0:
+    corner index i at i s voxels, centre index m at (m - 1) s + s/2). Marks the corners known.
+    Parallel over x-slices (counted first, so each writes its own range)."""
     hs = s // 2
-    nc = 0
-    for c in range(need_corner.size):
-        if need_corner.flat[c] and not known_corner.flat[c]:
-            nc += 1
-    nm = 0
-    for c in range(need_centre.size):
-        if need_centre.flat[c]:
-            nm += 1
+    ncx, cy, cz = need_corner.shape
+    nmx, my, mz = need_centre.shape
+    cnt_c = np.zeros(ncx + 1, dtype=np.int64)
+    cnt_m = np.zeros(nmx + 1, dtype=np.int64)
+    for i in prange(ncx):
+        n = 0
+        for j in range(cy):
+            for k in range(cz):
+                if need_corner[i, j, k] and not known_corner[i, j, k]:
+                    n += 1
+        cnt_c[i + 1] = n
+    for i in prange(nmx):
+        n = 0
+        for j in range(my):
+            for k in range(mz):
+                if need_centre[i, j, k]:
+                    n += 1
+        cnt_m[i + 1] = n
+    for i in range(ncx):
+        cnt_c[i + 1] += cnt_c[i]
+    for i in range(nmx):
+        cnt_m[i + 1] += cnt_m[i]
+    nc = cnt_c[ncx]
     flat_c = np.empty(nc, dtype=np.int64)
-    flat_m = np.empty(nm, dtype=np.int64)
-    pos = np.empty((nc + nm, 3), dtype=np.int64)
-    _, cy, cz = need_corner.shape
-    k = 0
-    for c in range(need_corner.size):
-        if need_corner.flat[c] and not known_corner.flat[c]:
-            known_corner.flat[c] = True
-            flat_c[k] = c
-            pos[k, 0] = (c // (cy * cz)) * s
-            pos[k, 1] = ((c // cz) % cy) * s
-            pos[k, 2] = (c % cz) * s
-            k += 1
-    _, my, mz = need_centre.shape
-    j = 0
-    for c in range(need_centre.size):
-        if need_centre.flat[c]:
-            flat_m[j] = c
-            pos[k, 0] = (c // (my * mz) - 1) * s + hs
-            pos[k, 1] = ((c // mz) % my - 1) * s + hs
-            pos[k, 2] = (c % mz - 1) * s + hs
-            j += 1
-            k += 1
-    return flat_c, flat_m, pos
+    flat_m = np.empty(cnt_m[nmx], dtype=np.int64)
+    pts = np.empty((nc + cnt_m[nmx], 3), dtype=np.float32)
+    for i in prange(ncx):
+        n = cnt_c[i]
+        for j in range(cy):
+            for k in range(cz):
+                if need_corner[i, j, k] and not known_corner[i, j, k]:
+                    known_corner[i, j, k] = True
+                    flat_c[n] = (i * cy + j) * cz + k
+                    pts[n, 0] = i * s * h
+                    pts[n, 1] = j * s * h
+                    pts[n, 2] = k * s * h
+                    n += 1
+    for i in prange(nmx):
+        n = cnt_m[i]
+        for j in range(my):
+            for k in range(mz):
+                if need_centre[i, j, k]:
+                    flat_m[n] = (i * my + j) * mz + k
+                    pts[nc + n, 0] = ((i - 1) * s + hs) * h
+                    pts[nc + n, 1] = ((j - 1) * s + hs) * h
+                    pts[nc + n, 2] = ((k - 1) * s + hs) * h
+                    n += 1
+    return flat_c, flat_m, pts
 
 
-@njit(cache=True, nogil=True)
-def scatter_nodes(flat_c, flat_m, rel, dd, cq, cd2, mq, md2):
-    """Write the query results ``rel`` (N, 3), ``dd`` (N,) of ``node_positions``' nodes into the
-    corner arrays ``cq`` (.., 3) / ``cd2`` and the centre arrays ``mq`` / ``md2``."""
+@njit(cache=True, parallel=True, nogil=True)
+def _scatter_nodes(flat_c, flat_m, closest, pts, cq, cd2, mq, md2):
+    """Write the closest points ``closest`` (N, 3) of ``node_positions``' nodes ``pts`` into the
+    corner arrays ``cq`` (.., 3, closest point minus node, metres) / ``cd2`` (squared distance)
+    and the centre arrays ``mq`` / ``md2``."""
     cqf = cq.reshape(-1, 3)
     mqf = mq.reshape(-1, 3)
     nc = flat_c.shape[0]
-    for k in range(nc):
-        c = flat_c[k]
-        cqf[c, 0], cqf[c, 1], cqf[c, 2] = rel[k, 0], rel[k, 1], rel[k, 2]
-        cd2.flat[c] = dd[k]
-    for j in range(flat_m.shape[0]):
-        c = flat_m[j]
-        mqf[c, 0], mqf[c, 1], mqf[c, 2] = rel[nc + j, 0], rel[nc + j, 1], rel[nc + j, 2]
-        md2.flat[c] = dd[nc + j]
+    for t in prange(nc + flat_m.shape[0]):
+        r0 = closest[t, 0] - pts[t, 0]
+        r1 = closest[t, 1] - pts[t, 1]
+        r2 = closest[t, 2] - pts[t, 2]
+        if t < nc:
+            c = flat_c[t]
+            cqf[c, 0], cqf[c, 1], cqf[c, 2] = r0, r1, r2
+            cd2.flat[c] = r0 * r0 + r1 * r1 + r2 * r2
+        else:
+            c = flat_m[t - nc]
+            mqf[c, 0], mqf[c, 1], mqf[c, 2] = r0, r1, r2
+            md2.flat[c] = r0 * r0 + r1 * r1 + r2 * r2
 
 
 @njit(cache=True, nogil=True)
@@ -674,3 +696,5 @@ rasterise_triangles = _one_launch_at_a_time(_rasterise_triangles)
 certify_blocks = _one_launch_at_a_time(_certify_blocks)
 certify_bcc = _one_launch_at_a_time(_certify_bcc)
 trilinear = _one_launch_at_a_time(_trilinear)
+node_positions = _one_launch_at_a_time(_node_positions)
+scatter_nodes = _one_launch_at_a_time(_scatter_nodes)

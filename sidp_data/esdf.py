@@ -608,11 +608,10 @@ def _exact_distance_all(unsigned_query, grid: VoxelGrid) -> tuple[np.ndarray, in
     return out, grid.n_voxels
 
 
-def _query_nodes(closest, pos_vox: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """Closest points at lattice nodes ``pos_vox`` (N, 3) int, in voxels relative to the grid
-    origin: (N, 3) float32 closest point minus node position (metres) and (N,) its squared norm."""
-    pts = (pos_vox * h).astype(np.float32)
-    rel = closest(pts) - pts
+def _query_nodes(closest, pts_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closest points at lattice nodes ``pts_m`` (N, 3) float32 metres from the grid origin:
+    (N, 3) float32 closest point minus node position and (N,) its squared norm."""
+    rel = closest(pts_m) - pts_m
     return rel, np.einsum("ij,ij->i", rel, rel)
 
 
@@ -641,7 +640,7 @@ def _certified_cubic(closest, shape: tuple, h: float, s: int, out: np.ndarray, s
     nb = [-(-n // s) for n in shape]  # blocks cover voxels [0, nb * s)
     nn = [b + 1 for b in nb]
     ijk = np.indices(nn).reshape(3, -1).T
-    rel, dd = _query_nodes(closest, ijk * s, h)
+    rel, dd = _query_nodes(closest, (ijk * (s * h)).astype(np.float32))
     stats["n_node_queries"] += len(ijk)
     q = rel.reshape(nn + [3])
     d2 = dd.reshape(nn)
@@ -797,13 +796,12 @@ def _certified_bcc(closest, shape: tuple, h: float, s: int, out: np.ndarray, sta
     # The level's own corner arrays (fresh from ``_finer_corners`` or the cubic level): filled
     # and marked known in place.
     cq, cd2, known_c = corners["corner_q"], corners["corner_d2"], corners["corner_known"]
-    flat_c, flat_m, pos = K.node_positions(need_c, known_c, need_m, s)
+    flat_c, flat_m, pts = K.node_positions(need_c, known_c, need_m, s, float(h))
     mq = np.empty(need_m.shape + (3,), dtype=np.float32)  # read only where queried (``need_m``)
     md2 = np.empty(need_m.shape, dtype=np.float32)
-    if len(pos):
-        rel, dd = _query_nodes(closest, pos, h)  # one query for the level
-        K.scatter_nodes(flat_c, flat_m, rel, dd, cq, cd2, mq, md2)
-    stats["n_node_queries"] += len(pos)
+    if len(pts):
+        K.scatter_nodes(flat_c, flat_m, closest(pts), pts, cq, cd2, mq, md2)  # one query for the level
+    stats["n_node_queries"] += len(pts)
     K.certify_bcc(out, s, tab_w, _bcc_local_ids(s, h), tab_e, tab_E, cq, cd2, mq, md2, float(h), _CERT_SLACK_M, *nxt)
     return {"corner_q": cq, "corner_d2": cd2, "corner_known": known_c,
             "centre_q": mq, "centre_d2": md2, "centre_known": need_m}

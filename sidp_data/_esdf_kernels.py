@@ -474,60 +474,44 @@ def flood_free(surface, seeds, from_boundary, free):
     return n
 
 
-@njit(cache=True, parallel=True, nogil=True)
-def _node_positions(need_corner, known_corner, need_centre, s, h):
+@njit(cache=True, nogil=True)
+def node_positions(need_corner, known_corner, need_centre, s, h):
     """The BCC nodes to query: corners needed and not known, then centres needed. Returns their
     flat indices in their arrays and their positions ((N, 3) float32 metres from voxel 0:
     corner index i at i s voxels, centre index m at (m - 1) s + s/2). Marks the corners known.
-    Parallel over x-slices (counted first, so each writes its own range)."""
+    (One thread: measured faster than a parallel count-and-fill at these sizes.)"""
     hs = s // 2
-    ncx, cy, cz = need_corner.shape
-    nmx, my, mz = need_centre.shape
-    cnt_c = np.zeros(ncx + 1, dtype=np.int64)
-    cnt_m = np.zeros(nmx + 1, dtype=np.int64)
-    for i in prange(ncx):
-        n = 0
-        for j in range(cy):
-            for k in range(cz):
-                if need_corner[i, j, k] and not known_corner[i, j, k]:
-                    n += 1
-        cnt_c[i + 1] = n
-    for i in prange(nmx):
-        n = 0
-        for j in range(my):
-            for k in range(mz):
-                if need_centre[i, j, k]:
-                    n += 1
-        cnt_m[i + 1] = n
-    for i in range(ncx):
-        cnt_c[i + 1] += cnt_c[i]
-    for i in range(nmx):
-        cnt_m[i + 1] += cnt_m[i]
-    nc = cnt_c[ncx]
+    nc = 0
+    for c in range(need_corner.size):
+        if need_corner.flat[c] and not known_corner.flat[c]:
+            nc += 1
+    nm = 0
+    for c in range(need_centre.size):
+        if need_centre.flat[c]:
+            nm += 1
     flat_c = np.empty(nc, dtype=np.int64)
-    flat_m = np.empty(cnt_m[nmx], dtype=np.int64)
-    pts = np.empty((nc + cnt_m[nmx], 3), dtype=np.float32)
-    for i in prange(ncx):
-        n = cnt_c[i]
-        for j in range(cy):
-            for k in range(cz):
-                if need_corner[i, j, k] and not known_corner[i, j, k]:
-                    known_corner[i, j, k] = True
-                    flat_c[n] = (i * cy + j) * cz + k
-                    pts[n, 0] = i * s * h
-                    pts[n, 1] = j * s * h
-                    pts[n, 2] = k * s * h
-                    n += 1
-    for i in prange(nmx):
-        n = cnt_m[i]
-        for j in range(my):
-            for k in range(mz):
-                if need_centre[i, j, k]:
-                    flat_m[n] = (i * my + j) * mz + k
-                    pts[nc + n, 0] = ((i - 1) * s + hs) * h
-                    pts[nc + n, 1] = ((j - 1) * s + hs) * h
-                    pts[nc + n, 2] = ((k - 1) * s + hs) * h
-                    n += 1
+    flat_m = np.empty(nm, dtype=np.int64)
+    pts = np.empty((nc + nm, 3), dtype=np.float32)
+    _, cy, cz = need_corner.shape
+    k = 0
+    for c in range(need_corner.size):
+        if need_corner.flat[c] and not known_corner.flat[c]:
+            known_corner.flat[c] = True
+            flat_c[k] = c
+            pts[k, 0] = (c // (cy * cz)) * s * h
+            pts[k, 1] = ((c // cz) % cy) * s * h
+            pts[k, 2] = (c % cz) * s * h
+            k += 1
+    _, my, mz = need_centre.shape
+    j = 0
+    for c in range(need_centre.size):
+        if need_centre.flat[c]:
+            flat_m[j] = c
+            pts[k, 0] = ((c // (my * mz) - 1) * s + hs) * h
+            pts[k, 1] = ((c // mz % my - 1) * s + hs) * h
+            pts[k, 2] = ((c % mz - 1) * s + hs) * h
+            j += 1
+            k += 1
     return flat_c, flat_m, pts
 
 
@@ -696,5 +680,4 @@ rasterise_triangles = _one_launch_at_a_time(_rasterise_triangles)
 certify_blocks = _one_launch_at_a_time(_certify_blocks)
 certify_bcc = _one_launch_at_a_time(_certify_bcc)
 trilinear = _one_launch_at_a_time(_trilinear)
-node_positions = _one_launch_at_a_time(_node_positions)
 scatter_nodes = _one_launch_at_a_time(_scatter_nodes)

@@ -630,8 +630,9 @@ def _certified_cubic(closest, shape: tuple, h: float, s: int, out: np.ndarray, s
       sum_c w_c |c|^2 - |x|^2 = sum_c w_c |x - c|^2 =: E(x).
 
     Where U - L <= h the midpoint is within h/2 of the exact distance, and is written to ``out``
-    (``_esdf_kernels.certify_blocks``; nearer than h to the surface, ``_estimate``'s wider rule). Any convex combination of nodes gives such bounds; the
-    finer levels use the BCC tetrahedra (``_certified_bcc``). ``need_centre``: the centre nodes
+    (``_esdf_kernels.certify_blocks``; nearer than h to the surface, ``_estimate``'s wider
+    rule). Any convex combination of nodes gives such bounds; the finer levels use the BCC
+    tetrahedra (``_certified_bcc``). ``need_centre``: the centre nodes
     of the BCC level of spacing ``s`` (cubes -1 .. nb, as ``_next_level``'s) that the voxels left
     open need, marked here. Returns the nodes' ``(q, d2)``.
     """

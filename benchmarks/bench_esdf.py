@@ -78,21 +78,9 @@ def furnished_room(min_faces: int = 100_000, ceiling: bool = True) -> tuple[np.n
     return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
 
 
-def best_of(n, fn):
-    """(best wall time, output of that run) of ``n`` runs: the machine is shared, the minimum is
-    the least disturbed figure."""
-    best, out = math.inf, None
-    for _ in range(n):
-        t = time.perf_counter()
-        o = fn()
-        dt = time.perf_counter() - t
-        if dt < best:
-            best, out = dt, o
-    return best, out
-
-
 def interleaved(n, fns: dict) -> dict:
-    """``best_of`` for several functions whose runs take turns (a, b, c, a, b, c, ...), so that a
+    """The best of ``n`` runs (the machine is shared: the minimum is the least disturbed figure)
+    of several functions whose runs take turns (a, b, c, a, b, c, ...), so that a
     slow phase of the shared machine slows them alike and their ratios stay fair. Returns
     name -> (best time, median time, output of the best run)."""
     times = {k: [] for k in fns}
@@ -106,6 +94,13 @@ def interleaved(n, fns: dict) -> dict:
                 out[k] = o
             times[k].append(dt)
     return {k: (min(ts), float(np.median(ts)), out[k]) for k, ts in times.items()}
+
+
+def best_of(n, fn):
+    """(best wall time, output of that run) of ``n`` runs: the machine is shared, the minimum is
+    the least disturbed figure."""
+    best, _, out = interleaved(n, {"fn": fn})["fn"]
+    return best, out
 
 
 def _memory_child(fn, conn):

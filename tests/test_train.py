@@ -87,6 +87,26 @@ def test_not_a_checkpoint(tmp_path):
         load_checkpoint(p)
 
 
+class _RunsCodeOnLoad:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return os.makedirs, (self.marker,)
+
+
+def test_checkpoint_that_would_run_code_is_refused_unrun(tmp_path):
+    # weights_only loading: a pickle that calls a function on load is refused before the call.
+    p = tmp_path / "evil.pt"
+    marker = tmp_path / "ran"
+    torch.save({"format": "x", "payload": _RunsCodeOnLoad(str(marker))}, p)
+    with pytest.raises(TrainingError, match="not a loadable checkpoint"):
+        load_checkpoint(p)
+    assert not marker.exists()
+
+
 def test_nan_loss_stops_naming_step_and_scenarios(store_maps, tmp_path, monkeypatch):
     from sidp_train import train as T
 

@@ -518,13 +518,13 @@ def _free_space(surface: np.ndarray, grid: VoxelGrid, seeds_m, bounds_m: np.ndar
     return free, seed_source
 
 
-def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: VoxelGrid, stats: dict,
-                         candidates: tuple | None = None) -> None:
+def _refine_surface_sign(free: np.ndarray, candidates: tuple, scene, grid: VoxelGrid, stats: dict) -> None:
     """Mark free the surface voxels whose centre a free neighbour sees without crossing a triangle.
 
     In place on ``free``. Only surface voxels change, so a wrong ray test can move the sign by
     at most the surface shell (< 1 voxel of distance), never open a path into an obstacle.
-    ``candidates``: ``_esdf_kernels.sign_candidates(surface, free)`` if already computed.
+    ``candidates``: the surface voxels not yet free, ``_esdf_kernels.sign_candidates``' (flat
+    indices, voxel indices).
     """
     import open3d as o3d
 
@@ -534,7 +534,7 @@ def _refine_surface_sign(free: np.ndarray, surface: np.ndarray, scene, grid: Vox
     origin = np.asarray(grid.origin_m, dtype=np.float32)
     free_flat = free.reshape(-1)
     # Work on the flat indices of the surface voxels only (a few % of the grid).
-    cand, ijk = K.sign_candidates(surface, free) if candidates is None else candidates
+    cand, ijk = candidates
     n_rays = n_flipped = rounds = 0
     tested = np.zeros(len(cand), dtype=np.uint8)  # rays cast so far, a bit per direction
     for rounds in range(1, _SIGN_REFINE_ROUNDS + 1):
@@ -1004,8 +1004,8 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
         scene = _open3d_scene(v - np.asarray(grid.origin_m), f, True)
         stats["bvh_s"] = time.perf_counter() - t
         # The thread's time includes its wait for the GIL to return (until the build ends).
-        (n_samples, n_free, *candidates), stats["rasterise_flood_s"] = job.result()
-        del job  # it holds the result, candidates included, as long as it lives
+        (n_samples, n_free, cand, cand_ijk), stats["rasterise_flood_s"] = job.result()
+        del job  # it holds the result, sign candidates included, as long as it lives
     stats["n_surface_samples"] = int(n_samples)
     stats["n_surface_voxels"] = int(np.count_nonzero(surface))
     if stats["n_surface_voxels"] == 0:
@@ -1015,8 +1015,8 @@ def esdf_from_mesh(vertices_m, faces, config: EsdfConfig, *, seeds_m: np.ndarray
 
     t = time.perf_counter()
     local = _local_grid(grid)
-    _refine_surface_sign(free, surface, scene, local, stats, tuple(candidates))
-    del candidates
+    _refine_surface_sign(free, (cand, cand_ijk), scene, local, stats)
+    del cand, cand_ijk
     stats["sign_refine_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
